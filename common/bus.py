@@ -1,0 +1,271 @@
+"""One zenoh session per process, with typed publishers and subscribers (DESIGN "Bus contract").
+
+Every service, tool and test talks to the bus through `Bus`: it opens the session from a JSON5
+file (or the built-in local default), builds keys under ``handover/<cell>/`` and encodes or
+decodes `common.messages` models with `common.codec`.
+
+The local default is peer mode with multicast scouting off: every process tries to listen on
+one well-known loopback port (``LOCAL_PORT``) and on an ephemeral one, and connects to the
+well-known one; gossip then links all peers directly. Whoever holds the well-known port can die:
+the others keep their links and re-connect to whoever takes the port next. No router, and no
+traffic leaves the machine.
+
+Subscriber callbacks run on zenoh's threads: they only decode and store the latest message (or
+append to a bounded queue) and count what they drop, so a slow service never stalls a session.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Callable, Generic, TypeVar
+
+import zenoh
+
+from common import codec
+from common.errors import ConfigError, DecodeError
+from common.keys import Keys
+from common.messages import Message
+
+log = logging.getLogger(__name__)
+M = TypeVar("M", bound=Message)
+
+LOCAL_PORT = 7447
+# CONNECTION_TO_SELF is logged as an error whenever a peer holding the well-known port dials it.
+ZENOH_LOG_DEFAULT = "error,zenoh_transport::unicast::establishment::open=off,zenoh::api::session=off"
+_log_started = False
+
+
+def local_config(port: int = LOCAL_PORT, shm: bool | None = None) -> dict:
+    """The single-machine default: peer mode on loopback, no multicast, gossip on."""
+    conf: dict = {
+        "mode": "peer",
+        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}", "tcp/127.0.0.1:0"], "exit_on_failure": False},
+        "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"], "exit_on_failure": False, "timeout_ms": -1},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+    }
+    if shm is not None:
+        conf["transport"] = {"shared_memory": {"enabled": shm}}
+    return conf
+
+
+def load_config(path: str | Path | None) -> zenoh.Config:
+    """A zenoh config from a JSON5 file, or the local default when path is None."""
+    if path is None:
+        return zenoh.Config.from_json5(json.dumps(local_config()))
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"zenoh config {p} does not exist; pass --zenoh-config with a JSON5 file "
+                          "from deploy/zenoh/ or leave it out for the local default")
+    try:
+        return zenoh.Config.from_file(str(p))
+    except Exception as exc:  # zenoh raises ZError with the parser's message
+        raise ConfigError(f"zenoh config {p} is not valid: {exc}") from None
+
+
+def init_zenoh_log() -> None:
+    """zenoh's own log to stderr; RUST_LOG overrides the filter (e.g. RUST_LOG=debug)."""
+    global _log_started
+    if not _log_started:
+        zenoh.init_log_from_env_or(ZENOH_LOG_DEFAULT)
+        _log_started = True
+
+
+class Counter:
+    """Thread-safe named counters (received, decode errors, drops) for metrics."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.values: dict[str, int] = collections.defaultdict(int)
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.values[name] += n
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.values)
+
+
+class Subscription(Generic[M]):
+    """Latest value (queue=1) or a bounded FIFO of decoded messages of one key."""
+
+    def __init__(self, suffix: str, cls: type[M], queue: int, on_message: Callable[[M], None] | None):
+        self.suffix = suffix
+        self.cls = cls
+        self._queue: collections.deque[M] = collections.deque(maxlen=max(1, queue))
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._latest: M | None = None
+        self._on_message = on_message
+        self.received = 0
+        self.decode_errors = 0
+        self.drops = 0
+        self.last_error: str = ""
+        self._last_error_log = 0.0
+        self._zsub = None
+
+    # Runs on a zenoh thread: decode, store, count. Nothing heavy.
+    def _callback(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = codec.decode(sample.payload.to_bytes(), self.cls)
+        except DecodeError as exc:
+            with self._lock:
+                self.decode_errors += 1
+                self.last_error = str(exc)
+            now = time.monotonic()
+            if now - self._last_error_log > 1.0:  # at most once a second per key
+                self._last_error_log = now
+                log.warning("dropped a bad message on %s: %s", self.suffix, exc)
+            return
+        with self._cond:
+            self.received += 1
+            if len(self._queue) == self._queue.maxlen:
+                self.drops += 1
+            self._queue.append(msg)
+            self._latest = msg
+            self._cond.notify_all()
+        if self._on_message is not None:
+            self._on_message(msg)
+
+    def latest(self) -> M | None:
+        """The newest message received, kept (None before the first)."""
+        with self._lock:
+            return self._latest
+
+    def take(self) -> M | None:
+        """The newest message if it was not taken yet, else None."""
+        with self._lock:
+            if not self._queue:
+                return None
+            msg = self._queue[-1]
+            self._queue.clear()
+            return msg
+
+    def drain(self) -> list[M]:
+        """Every queued message in arrival order (queue > 1), emptying the queue."""
+        with self._lock:
+            out = list(self._queue)
+            self._queue.clear()
+            return out
+
+    def wait(self, timeout: float) -> M | None:
+        """Block until a new message is queued (tests and tools), then take it."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not self._queue:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            msg = self._queue[-1]
+            self._queue.clear()
+            return msg
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return {"received": self.received, "decode_errors": self.decode_errors, "drops": self.drops}
+
+
+class Publisher(Generic[M]):
+    def __init__(self, session: zenoh.Session, key: str, cls: type[M], express: bool):
+        self.key = key
+        self.cls = cls
+        self.sent = 0
+        self._pub = session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.DROP,
+            express=express,
+        )
+
+    def put(self, msg: M) -> None:
+        if not isinstance(msg, self.cls):
+            raise TypeError(f"{self.key} carries {self.cls.__name__}, not {type(msg).__name__}")
+        self._pub.put(codec.encode(msg))
+        self.sent += 1
+
+    def put_bytes(self, data: bytes) -> None:
+        """Raw bytes, for replay and fault tests only."""
+        self._pub.put(data)
+        self.sent += 1
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Bus:
+    """The process's zenoh session, scoped to one cell."""
+
+    def __init__(self, session: zenoh.Session, cell: str = "cell0"):
+        self.session = session
+        self.keys = Keys(cell)
+        self.subscriptions: list[Subscription] = []
+        self.publishers: list[Publisher] = []
+        self._tokens: list = []
+
+    @classmethod
+    def open(cls, zenoh_config: str | Path | dict | None = None, cell: str = "cell0") -> "Bus":
+        init_zenoh_log()
+        if isinstance(zenoh_config, dict):
+            conf = zenoh.Config.from_json5(json.dumps(zenoh_config))
+        else:
+            conf = load_config(zenoh_config)
+        return cls(zenoh.open(conf), cell)
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for tok in self._tokens:
+            try:
+                tok.undeclare()
+            except Exception:
+                pass
+        self._tokens.clear()
+        try:
+            self.session.close()
+        except Exception:
+            pass
+
+    def subscribe(
+        self, suffix: str, cls: type[M], queue: int = 1, on_message: Callable[[M], None] | None = None
+    ) -> Subscription[M]:
+        sub: Subscription[M] = Subscription(suffix, cls, queue, on_message)
+        sub._zsub = self.session.declare_subscriber(self.keys.key(suffix), sub._callback)
+        self.subscriptions.append(sub)
+        return sub
+
+    def publisher(self, suffix: str, cls: type[M], express: bool = True) -> Publisher[M]:
+        pub: Publisher[M] = Publisher(self.session, self.keys.key(suffix), cls, express)
+        self.publishers.append(pub)
+        return pub
+
+    def subscribe_raw(self, key_expr: str, callback: Callable[[zenoh.Sample], None]):
+        """Undecoded samples on any key expression (recorder, topics)."""
+        return self.session.declare_subscriber(key_expr, callback)
+
+    def declare_health(self, service: str):
+        """A liveliness token under health/<service>: it vanishes when the process dies."""
+        tok = self.session.liveliness().declare_token(self.keys.health(service))
+        self._tokens.append(tok)
+        return tok
+
+    def live_services(self, timeout: float = 1.0) -> list[str]:
+        """Names of services whose health token is alive now."""
+        prefix = self.keys.health("")
+        names = []
+        for reply in self.session.liveliness().get(self.keys.health("*"), timeout=timeout):
+            if reply.ok is not None:
+                key = str(reply.ok.key_expr)
+                names.append(key[len(prefix):])
+        return sorted(set(names))
+
+    def counters(self) -> dict[str, dict[str, int]]:
+        return {s.suffix: s.counters() for s in self.subscriptions}

@@ -1,0 +1,69 @@
+"""The daemon skeleton as a real process: health, metrics at 1 Hz, clean exit on SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+from common import messages as m
+from tests.support import wait_for
+
+DAEMON = """
+import sys
+from common.service import Service, run_service
+from common import messages as m
+
+class Echo(Service):
+    name = "echo"
+    def setup(self):
+        self.inp = self.bus.subscribe("robot/state", m.RobotState)
+        self.out = self.bus.publisher("control/status", m.ControlStatus)
+    def step(self):
+        s = self.inp.take()
+        if s is not None:
+            self.metrics.count("states")
+            self.out.put(m.ControlStatus(header=self.header("status"), mode="echo", state="idle",
+                                         reason=str(s.header.seq)))
+
+sys.exit(run_service(Echo, sys.argv[1:]))
+"""
+
+
+def _state(i: int) -> m.RobotState:
+    import numpy as np
+
+    return m.RobotState(header=m.Header(stamp_ns=i, seq=i), q=np.zeros(7), dq=np.zeros(7),
+                        gripper_width=0.0, ee_pose=m.Pose(position=(0, 0, 0)))
+
+
+def test_daemon_runs_reports_metrics_and_exits_on_signals(bus, zenoh_config_file, cell):
+    status = bus.subscribe("control/status", m.ControlStatus)
+    metrics = bus.subscribe("metrics/echo", m.ServiceMetrics)
+    pub = bus.publisher("robot/state", m.RobotState)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        proc = subprocess.Popen([sys.executable, "-c", DAEMON, "--zenoh-config", str(zenoh_config_file),
+                                 "--cell", cell, "--set", "rate_hz=50"])
+        try:
+            assert wait_for(lambda: "echo" in bus.live_services(timeout=0.3), 15)
+            pub.put(_state(7))
+            got = wait_for(lambda: status.take(), 5)
+            while got is None or got.reason != "7":
+                pub.put(_state(7))
+                got = status.wait(1.0) or got
+            met = metrics.wait(3.0)
+            assert met is not None and met.service == "echo" and met.loop_hz > 10
+            proc.send_signal(sig)
+            t0 = time.monotonic()
+            assert proc.wait(5) == 0
+            assert time.monotonic() - t0 < 1.5
+        finally:
+            proc.kill()
+            proc.wait()
+
+
+def test_bad_config_is_a_clear_error(zenoh_config_file, cell):
+    out = subprocess.run([sys.executable, "-c", DAEMON, "--set", "rate_hz=-3"], capture_output=True, text=True,
+                         timeout=30)
+    assert out.returncode == 2 and "rate_hz" in out.stderr
