@@ -1,0 +1,178 @@
+"""The task model: reverse-order action choice, stillness, stale inputs, retries, the full episode."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.planner.task import (
+    ACTIONS, Action, Intent, Observation, StillnessDetector, TaskModel, TaskParams, World, plan,
+)
+
+MS = 1_000_000
+
+# The states of the paper's task figure (wait, approach, grasp, drop) plus the reactive branches.
+BASE = dict(robot_fresh=True, vision_fresh=True)
+CASES = [
+    ("wait_home", dict()),
+    ("wait_home", dict(hand_present=True, has_grasp=True)),  # hand there but not yet still
+    ("approach", dict(hand_present=True, presented=True, has_grasp=True)),
+    ("track_object", dict(hand_present=True, presented=True, has_grasp=False)),
+    ("grasp", dict(hand_present=True, presented=True, has_grasp=True, at_standoff=True)),
+    ("grasp", dict(grasp_active=True, hand_present=True)),
+    ("recover", dict(grasp_failed=True, hand_present=True, presented=True, has_grasp=True)),
+    ("retreat", dict(holding=True, gripper_open=False)),
+    ("drop", dict(holding=True, retreated=True, hand_present=True, presented=True, has_grasp=True,
+                  at_standoff=True, gripper_open=False)),
+    ("release", dict(holding=True, retreated=True, at_drop=True, dwell_done=True, gripper_open=False)),
+    ("done", dict(delivered=True, hand_present=True, presented=True, has_grasp=True)),
+    ("pause", dict(hand_present=True, presented=True, has_grasp=True, vision_fresh=False)),
+    ("hold_stale", dict(robot_fresh=False, hand_present=True, presented=True, has_grasp=True)),
+    ("hold_stale", dict(robot_fresh=False, holding=True, retreated=True)),
+]
+
+
+@pytest.mark.parametrize("expected,preds", CASES, ids=[f"{e}-{i}" for i, (e, _) in enumerate(CASES)])
+def test_reverse_order_picks_the_right_action(expected, preds):
+    w = World(**{**BASE, **preds})
+    assert TaskModel().choose(w).name == expected
+
+
+def test_stale_vision_never_approaches_or_grasps():
+    for at_standoff in (False, True):
+        w = World(robot_fresh=True, vision_fresh=False, hand_present=True, presented=True,
+                  has_grasp=True, at_standoff=at_standoff)
+        name = TaskModel().choose(w).name
+        assert name == "pause"
+        assert TaskModel().choose(w).intent.mode == "hold"
+
+
+def test_symbolic_plan_reaches_delivery():
+    w = World(robot_fresh=True, vision_fresh=True, hand_present=True, presented=True, has_grasp=True)
+    assert plan(w, {"delivered": True}) == ("approach", "grasp", "drop", "release")
+    assert plan(World(robot_fresh=True, holding=True, retreated=True), {"delivered": True}) == ("drop", "release")
+
+
+def test_adding_an_action_is_adding_a_class():
+    class Wave(Action):
+        name = "wave"
+        pre = ({"hand_present": True, "presented": False},)
+        intent = Intent("hold", None, "keep")
+
+    actions = (ACTIONS[0], Wave, *ACTIONS[1:])
+    model = TaskModel(actions=actions)
+    assert model.choose(World(robot_fresh=True, vision_fresh=True, hand_present=True)).name == "wave"
+    with pytest.raises(TypeError, match="unknown predicates"):
+        type("Bad", (Action,), {"name": "bad", "pre": ({"no_such": True},), "intent": Intent("hold")})
+
+
+def test_stillness_detector():
+    det = StillnessDetector(speed_mps=0.02, hold_s=0.5, window_s=0.2)
+    t = 0
+    # moving at 10 cm/s: never still
+    for k in range(30):
+        t = k * 66 * MS
+        assert not det.update(t, (0.5 + 0.1 * t * 1e-9, 0.0, 0.4))
+    # then still (with 1 mm jitter): still after 0.5 s, not before
+    t0 = t
+    still_at = None
+    for k in range(1, 30):
+        t = t0 + k * 66 * MS
+        jitter = 0.001 * (-1) ** k
+        if det.update(t, (0.5 + 0.1 * t0 * 1e-9 + jitter, 0.0, 0.4)) and still_at is None:
+            still_at = (t - t0) * 1e-9
+    assert still_at is not None and 0.5 <= still_at <= 0.9
+
+
+class Sim:
+    """A tiny scripted world around the task model: palm, standoff error, gripper."""
+
+    def __init__(self, **kw):
+        self.model = TaskModel(TaskParams(**kw))
+        self.t = 0
+        self.obs = dict(robot_fresh=True, vision_fresh=True, hand_visible=True,
+                        palm_position=(0.6, 0.0, 0.4), has_grasp=True, standoff_pos_err_m=0.3,
+                        standoff_rot_err_rad=1.0, retreat_err_m=0.3, drop_err_m=0.5,
+                        gripper_width_m=0.08, grasped=False)
+
+    def tick(self, dt_ms=66, **changes):
+        self.obs.update(changes)
+        self.t += dt_ms * MS
+        return self.model.tick(Observation(now_ns=self.t, palm_stamp_ns=self.t, **self.obs))
+
+    def run_until(self, action, n=50, **changes):
+        for _ in range(n):
+            d = self.tick(**changes)
+            if d.action == action:
+                return d
+        raise AssertionError(f"never reached {action}; last {d.action}")
+
+
+def test_approach_starts_once_still_and_stale_inputs_stop_it():
+    s = Sim()
+    first = s.tick()
+    assert first.action == "wait_home"
+    d = s.run_until("approach")
+    assert s.t >= 0.5e9  # waited for the palm to be still
+    assert d.intent == Intent("track_pose", "standoff", "open")
+    # vision goes stale: the approach stops (hold), and after the hand is lost the robot goes home
+    assert s.tick(vision_fresh=False).action == "pause"
+    assert s.run_until("wait_home", vision_fresh=False).intent.mode == "home"
+    # fresh again: the object must be presented (still) again before approaching
+    assert s.tick(vision_fresh=True).action == "wait_home"
+    s.run_until("approach")
+
+
+def test_failed_grasp_opens_backs_off_and_retries_counting_attempts():
+    s = Sim()
+    s.run_until("approach")
+    d = s.tick(standoff_pos_err_m=0.01, standoff_rot_err_rad=0.05)
+    assert d.action == "grasp" and d.attempts == 1 and d.latch_grasp
+    assert d.intent.mode == "grasp_line"
+    assert s.tick(standoff_pos_err_m=0.05).action == "grasp"  # open loop: keeps going off the standoff
+    # closes on nothing
+    d = s.tick(gripper_width_m=0.0, grasped=False)
+    assert d.action == "recover" and d.intent == Intent("track_pose", "retreat", "open")
+    d = s.tick(gripper_width_m=0.04)
+    assert d.action == "recover"  # still opening
+    # open and back at the standoff: approach again, then a second attempt
+    d = s.tick(gripper_width_m=0.08, retreat_err_m=0.01, standoff_pos_err_m=0.01)
+    assert d.action == "grasp" and d.attempts == 2
+
+
+def test_successful_grasp_retreats_drops_releases_and_ends():
+    s = Sim(drop_dwell_s=0.2)
+    s.run_until("approach")
+    s.tick(standoff_pos_err_m=0.01, standoff_rot_err_rad=0.05)
+    d = s.tick(gripper_width_m=0.03, grasped=True)
+    assert d.action == "grasp"  # control is still pulling back
+    d = s.tick(retreat_err_m=0.01, hand_visible=False)
+    assert d.action == "drop" and d.intent.gripper == "keep"
+    assert s.tick(drop_err_m=0.01).action == "drop"
+    d = s.run_until("release")
+    assert d.intent.gripper == "open"
+    d = s.tick(gripper_width_m=0.05, grasped=False)
+    assert d.action == "done"
+    s.model.reset()
+    assert s.tick(gripper_width_m=0.08, hand_visible=True).action == "wait_home"
+
+
+def test_stale_vision_during_grasp_aborts_it_but_not_once_held():
+    s = Sim()
+    s.run_until("approach")
+    s.tick(standoff_pos_err_m=0.01, standoff_rot_err_rad=0.05)
+    assert s.tick(vision_fresh=False).action == "pause"
+    d = s.tick(vision_fresh=False)
+    assert d.action == "recover"  # the interrupted grasp counts as failed: back off, open
+
+    s = Sim()
+    s.run_until("approach")
+    s.tick(standoff_pos_err_m=0.01, standoff_rot_err_rad=0.05)
+    s.tick(gripper_width_m=0.03, grasped=True)
+    assert s.tick(vision_fresh=False).action == "grasp"  # held: finish pulling back
+
+
+def test_robot_state_stale_holds_even_when_holding():
+    s = Sim()
+    s.run_until("approach")
+    d = s.tick(robot_fresh=False)
+    assert d.action == "hold_stale" and d.intent.mode == "hold"
