@@ -1,0 +1,267 @@
+"""Point-cloud cores of perception: depth to points, the palm crop, projection, labelling.
+
+The paper's segmentation stage (section "Hand and Object Segmentation"): crop the point cloud
+within ``r`` (20 cm) of the tracked palm, label each cropped point hand or object by the hand
+mask at its pixel, and hand both clouds to grasping in the robot base frame. Everything here is
+numpy over arrays and knows nothing of the bus; `pipeline.py` strings it together per frame.
+
+Cost does not grow with camera resolution: `sphere_roi` bounds the pixels the crop sphere can
+project to, and every later step works on that region of interest (ROI) only.
+
+Conventions: depth is uint16 millimetres (0 = no reading), points are float32 metres in the
+camera optical frame (x right, y down, z forward) until `transform_points` moves them to base.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common import messages as m
+
+
+@dataclass(frozen=True)
+class Roi:
+    """A pixel rectangle [x0, x1) x [y0, y1) of the full image, read every ``step`` pixels.
+
+    ``step`` > 1 bounds the work on a high-resolution image: ROI cell (r, c) is image pixel
+    (y0 + r * step, x0 + c * step). ``width`` and ``height`` count cells, not pixels.
+    """
+
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+    step: int = 1
+
+    @property
+    def width(self) -> int:
+        return len(range(self.x0, self.x1, self.step))
+
+    @property
+    def height(self) -> int:
+        return len(range(self.y0, self.y1, self.step))
+
+    @property
+    def slices(self) -> tuple[slice, slice]:
+        return slice(self.y0, self.y1, self.step), slice(self.x0, self.x1, self.step)
+
+    def to_image(self, pixels: np.ndarray) -> np.ndarray:
+        """(N, 2) (row, col) ROI cells -> (N, 2) (row, col) image pixels."""
+        return pixels * self.step + np.array([self.y0, self.x0])
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole intrinsics of a frame (no distortion: the drivers deliver rectified images)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def from_msg(cls, intr: m.Intrinsics) -> "CameraModel":
+        return cls(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
+
+
+def sphere_roi(
+    center: np.ndarray, radius: float, cam: CameraModel, near: float = 0.05, max_side: int | None = None
+) -> Roi | None:
+    """The pixel rectangle that contains the image of the sphere (camera frame), or None.
+
+    Projects the corners of the sphere's bounding cube (its near face clipped to ``near`` metres):
+    the image of a convex body in front of the camera lies in the convex hull of its vertices'
+    images, so the rectangle is conservative. None when the sphere is wholly behind the camera or
+    off the image. ``max_side`` picks the smallest step that keeps both sides at most that many
+    cells, so the work per frame is bounded whatever the camera resolution.
+    """
+    c = np.asarray(center, dtype=np.float64)
+    if not np.isfinite(c).all() or c[2] + radius <= near:
+        return None
+    zs = np.array([max(c[2] - radius, near), c[2] + radius])
+    xs = np.array([c[0] - radius, c[0] + radius])
+    ys = np.array([c[1] - radius, c[1] + radius])
+    u = cam.fx * xs[:, None] / zs[None, :] + cam.cx
+    v = cam.fy * ys[:, None] / zs[None, :] + cam.cy
+    x0 = max(int(np.floor(u.min())), 0)
+    x1 = min(int(np.ceil(u.max())) + 1, cam.width)
+    y0 = max(int(np.floor(v.min())), 0)
+    y1 = min(int(np.ceil(v.max())) + 1, cam.height)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    step = 1 if not max_side else max(1, -(-max(x1 - x0, y1 - y0) // max_side))
+    return Roi(x0, y0, x1, y1, step)
+
+
+def depth_to_meters(depth_mm: np.ndarray, min_m: float = 0.0, max_m: float = np.inf) -> np.ndarray:
+    """uint16 mm -> float32 m; readings outside [min_m, max_m] (and 0) become 0 (invalid)."""
+    d = depth_mm.astype(np.float32) * np.float32(1e-3)
+    d[(d < min_m) | (d > max_m)] = 0.0
+    return d
+
+
+def backproject(depth_m: np.ndarray, cam: CameraModel, roi: Roi | None = None) -> np.ndarray:
+    """(h, w) depth in metres of the ROI (or full image) -> (h, w, 3) float32 camera-frame points."""
+    h, w = depth_m.shape
+    x0, y0, step = (roi.x0, roi.y0, roi.step) if roi is not None else (0, 0, 1)
+    u = (x0 + step * np.arange(w)).astype(np.float32)
+    v = (y0 + step * np.arange(h)).astype(np.float32)
+    x = (u[None, :] - np.float32(cam.cx)) * np.float32(1.0 / cam.fx) * depth_m
+    y = (v[:, None] - np.float32(cam.cy)) * np.float32(1.0 / cam.fy) * depth_m
+    return np.stack([x, y, depth_m.astype(np.float32, copy=False)], axis=-1)
+
+
+def project(points: np.ndarray, cam: CameraModel) -> np.ndarray:
+    """(N, 3) camera-frame points -> (N, 2) float pixel coordinates (u, v); z must be > 0."""
+    p = np.asarray(points, dtype=np.float64)
+    z = p[:, 2]
+    return np.stack([cam.fx * p[:, 0] / z + cam.cx, cam.fy * p[:, 1] / z + cam.cy], axis=1)
+
+
+def flying_pixels(depth_m: np.ndarray, jump_m: float, rel: float) -> np.ndarray:
+    """Boolean mask of flying pixels: depth readings that float between two surfaces.
+
+    Time-of-flight and stereo cameras mix foreground and background at depth edges into points in
+    mid-air. Such a pixel differs from BOTH of its neighbours along some direction (horizontal,
+    vertical or a diagonal) by more than ``max(jump_m, rel * depth)``; a genuine edge pixel of the
+    foreground still has a neighbour on its own surface, so it is kept. Missing neighbours count
+    as different (an isolated reading is flying too).
+    """
+    d = depth_m
+    h, w = d.shape
+    if h < 3 or w < 3:
+        return np.zeros_like(d, dtype=bool)
+    p = np.pad(d, 1, mode="edge")  # the image border is not a missing neighbour
+    thr = np.maximum(np.float32(jump_m), np.float32(rel) * d)
+
+    def nb(dy: int, dx: int) -> np.ndarray:
+        return p[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+
+    def differs(n: np.ndarray) -> np.ndarray:
+        return (n <= 0.0) | (np.abs(n - d) > thr)
+
+    out = np.zeros((h, w), dtype=bool)
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        out |= differs(nb(dy, dx)) & differs(nb(-dy, -dx))
+    return out & (d > 0.0)
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(4, 4) transform applied to (N, 3) points, float32 out."""
+    R = T[:3, :3].astype(np.float32)
+    t = T[:3, 3].astype(np.float32)
+    return (points.astype(np.float32, copy=False) @ R.T + t).astype(np.float32, copy=False)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point per occupied voxel (the mean of its points); ``voxel <= 0`` returns the input."""
+    if voxel <= 0 or len(points) == 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    out = np.empty((len(counts), 3), dtype=np.float64)
+    for k in range(3):
+        out[:, k] = np.bincount(inverse, weights=points[:, k], minlength=len(counts))
+    return (out / counts[:, None]).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Crop:
+    """The cropped points of one frame, camera frame, and where they sit in the ROI."""
+
+    roi: Roi
+    points: np.ndarray  # (N, 3) float32, camera frame
+    pixels: np.ndarray  # (N, 2) int (row, col) inside the ROI
+    valid_in_roi: int  # valid depth readings in the ROI (before the sphere test)
+    flying: int  # readings dropped as flying pixels
+    depth_m: np.ndarray  # (h, w) float32 depth of the ROI, 0 where invalid, flying or out of range
+
+
+def crop_sphere(
+    depth_mm: np.ndarray,
+    cam: CameraModel,
+    center: np.ndarray,
+    radius: float,
+    *,
+    min_depth_m: float = 0.0,
+    max_depth_m: float = np.inf,
+    flying_jump_m: float | None = None,
+    flying_rel: float = 0.0,
+    max_side: int | None = None,
+) -> Crop | None:
+    """Points of the depth image within ``radius`` of ``center`` (camera frame); None off-image.
+
+    Only the ROI of the sphere is read (every ``roi.step`` pixels, see `sphere_roi`). Flying
+    pixels are removed first when ``flying_jump_m`` is given.
+    """
+    roi = sphere_roi(center, radius, cam, max_side=max_side)
+    if roi is None:
+        return None
+    c = np.asarray(center, dtype=np.float32)
+    # Depth outside the sphere's z-range can never be inside it: mask it before backprojecting.
+    d = depth_to_meters(
+        depth_mm[roi.slices], max(min_depth_m, float(c[2]) - radius - 0.05), min(max_depth_m, float(c[2]) + radius + 0.05)
+    )
+    valid = d > 0.0
+    n_flying = 0
+    if flying_jump_m is not None:
+        fly = flying_pixels(d, flying_jump_m, flying_rel)
+        n_flying = int(fly.sum())
+        valid &= ~fly
+        d[fly] = 0.0
+    rows, cols = np.nonzero(valid)
+    z = d[rows, cols]
+    x = (cols.astype(np.float32) * roi.step + np.float32(roi.x0 - cam.cx)) * z * np.float32(1.0 / cam.fx)
+    y = (rows.astype(np.float32) * roi.step + np.float32(roi.y0 - cam.cy)) * z * np.float32(1.0 / cam.fy)
+    pts = np.stack([x, y, z], axis=1)
+    inside = np.einsum("ij,ij->i", pts - c, pts - c) <= np.float32(radius * radius)
+    return Crop(
+        roi=roi,
+        points=pts[inside],
+        pixels=np.stack([rows[inside], cols[inside]], axis=1),
+        valid_in_roi=int(valid.sum()),
+        flying=n_flying,
+        depth_m=d,
+    )
+
+
+def label_points(mask: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """Hand labels of points from a boolean (h, w) mask and their (row, col) pixels in it."""
+    return mask[pixels[:, 0], pixels[:, 1]].astype(bool)
+
+
+def points_to_mask(pixels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Boolean mask of the given (row, col) pixels (the label-free training masks start here)."""
+    out = np.zeros(shape, dtype=bool)
+    out[pixels[:, 0], pixels[:, 1]] = True
+    return out
+
+
+def palm_frame(keypoints: dict[str, np.ndarray], palm: np.ndarray) -> np.ndarray:
+    """A 4x4 palm pose from hand keypoints (camera frame): origin at the palm.
+
+    x points from the wrist to the hand tip (along the fingers), z is the palm normal (x crossed
+    with the wrist-to-thumb direction), y completes the frame. Missing or degenerate keypoints
+    give the identity rotation.
+    """
+    T = np.eye(4)
+    T[:3, 3] = palm
+    w, tip, th = keypoints.get("wrist"), keypoints.get("hand_tip"), keypoints.get("thumb")
+    if w is None or tip is None or th is None:
+        return T
+    x = np.asarray(tip, float) - np.asarray(w, float)
+    s = np.asarray(th, float) - np.asarray(w, float)
+    z = np.cross(x, s)
+    if np.linalg.norm(x) < 1e-6 or np.linalg.norm(z) < 1e-9:
+        return T
+    x /= np.linalg.norm(x)
+    z /= np.linalg.norm(z)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    return T

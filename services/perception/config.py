@@ -1,0 +1,121 @@
+"""Configuration of the perception service (`handover-perception`): one pydantic model.
+
+Read from TOML (``--config perception.toml``) and overridden by ``--set key=value``; every
+default works on the simulated cell out of the box. `ServiceConfig` (common/service.py) adds the
+fields every daemon shares (cell, zenoh_config, rate_hz, sim_time, log_level).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+try:  # the daemon skeleton is written by the lead; the cores and tools do not need it
+    from common.service import ServiceConfig as _Base
+except ImportError:  # pragma: no cover - only before common/service.py lands
+    class _Base(BaseModel):  # type: ignore[no-redef]
+        model_config = ConfigDict(extra="forbid")
+
+
+DEFAULT_MODEL = Path(__file__).with_name("models") / "hand_light.pt"
+
+
+class CropConfig(BaseModel):
+    """The paper's crop around the tracked palm and the clean-up of the cropped points."""
+
+    model_config = ConfigDict(extra="forbid")
+    radius_m: float = Field(default=0.20, gt=0.0, le=1.0, description="crop sphere radius around the palm")
+    min_depth_m: float = Field(default=0.15, ge=0.0, description="nearer depth readings are invalid")
+    max_depth_m: float = Field(default=4.0, gt=0.0)
+    flying_filter: bool = True
+    flying_jump_m: float = Field(default=0.02, ge=0.0, description="absolute depth jump that marks a flying pixel")
+    flying_rel: float = Field(default=0.02, ge=0.0, description="relative depth jump (fraction of depth) for flying pixels")
+    voxel_m: float = Field(default=0.004, ge=0.0, description="voxel size of the published clouds; 0 keeps every point")
+    min_depth_points: int = Field(default=50, ge=1, description="fewer valid points in the crop: reason no_depth")
+    min_object_points: int = Field(default=30, ge=1, description="fewer object points: reason no_object_points")
+    max_roi_side: int = Field(
+        default=400, ge=16, le=8192,
+        description="read the ROI every k-th pixel so that neither side exceeds this many (bounds the cost at 720p and above)",
+    )
+    palm_min_confidence: float = Field(default=0.3, ge=0.0, le=1.0)
+
+
+class SelfFilterConfig(BaseModel):
+    """Removal of the robot's own points (the gripper enters the crop during the approach)."""
+
+    model_config = ConfigDict(extra="forbid")
+    enabled: bool = True
+    margin_m: float = Field(default=0.02, ge=0.0, description="points nearer than this to a robot sphere are dropped")
+    state_max_age_ms: float = Field(default=100.0, gt=0.0, description="older robot state is not trusted")
+    require_state: bool = Field(
+        default=False,
+        description="true: publish nothing without fresh robot state; false: publish unfiltered and count no_robot_state",
+    )
+
+
+class NetConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    checkpoint: Path = Field(default=DEFAULT_MODEL, description="trained model (handover perception train)")
+    device: str = Field(default="auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$")
+    threshold: float = Field(default=0.5, gt=0.0, lt=1.0)
+    threads: int = Field(default=1, ge=1, le=64, description="torch CPU threads")
+
+
+class ColorConfig(BaseModel):
+    """Skin-colour thresholds in YCrCb (OpenCV's 8-bit ranges) for the colour fallback."""
+
+    model_config = ConfigDict(extra="forbid")
+    cr_min: int = 135
+    cr_max: int = 180
+    cb_min: int = 85
+    cb_max: int = 135
+    y_min: int = 40
+
+
+class DepthSegConfig(BaseModel):
+    """Keypoint-capsule fallback: points within this radius of the tracked hand skeleton are hand."""
+
+    model_config = ConfigDict(extra="forbid")
+    finger_radius_m: float = Field(default=0.045, gt=0.0, description="half a hand's width")
+    palm_radius_m: float = Field(default=0.06, gt=0.0)
+    forearm_m: float = Field(default=0.25, ge=0.0, description="extend the wrist-palm axis this far back (the forearm)")
+
+
+class MatchConfig(BaseModel):
+    """Body frames arrive late (the Kinect tracker: ~0.2 s); they are matched to RGBD by stamp."""
+
+    model_config = ConfigDict(extra="forbid")
+    max_dt_ms: float = Field(default=40.0, gt=0.0, description="body and rgbd stamps further apart do not match")
+    wait_ms: float = Field(default=300.0, ge=0.0, description="how long an rgbd frame waits for its body frame")
+    history: int = Field(default=32, ge=1, le=1024)
+
+
+class SourceConfig(BaseModel):
+    """Where frames come from: the bus (sim or another driver process), a recording, or hardware."""
+
+    model_config = ConfigDict(extra="forbid")
+    camera: Literal["bus", "replay", "realsense", "k4a"] = "bus"
+    body: Literal["bus", "replay", "k4a", "none"] = "bus"
+    replay_path: Path | None = None
+    replay_loop: bool = False
+    camera_pose_file: Path | None = Field(default=None, description="camera pose in base (handover calibrate writes it)")
+    width: int = 1280
+    height: int = 720
+    fps: int = 30
+    publish_camera: bool = Field(default=True, description="publish driver frames on camera/rgbd and camera/body")
+
+
+class PerceptionConfig(_Base):
+    segmenter: Literal["auto", "net", "color", "depth"] = Field(
+        default="auto", description="auto: the net when its checkpoint exists, else the depth fallback"
+    )
+    crop: CropConfig = Field(default_factory=CropConfig)
+    self_filter: SelfFilterConfig = Field(default_factory=SelfFilterConfig)
+    net: NetConfig = Field(default_factory=NetConfig)
+    color: ColorConfig = Field(default_factory=ColorConfig)
+    depth_seg: DepthSegConfig = Field(default_factory=DepthSegConfig)
+    match: MatchConfig = Field(default_factory=MatchConfig)
+    source: SourceConfig = Field(default_factory=SourceConfig)
+    net_input: int = Field(default=160, ge=32, le=1024, description="side of the square network input")

@@ -1,0 +1,216 @@
+"""One frame of perception: RGBD + matched body keypoints (+ robot state) -> hand and object clouds.
+
+This is the paper's segmentation stage end to end, still free of the bus: `service.py` feeds it
+decoded messages, the bench and the tools call it directly. Steps, each in `cloud.py` or
+`segment.py`:
+
+1. check the frame (sizes, intrinsics) -> ``bad_frame`` reasons;
+2. the palm keypoint (camera frame) -> ``no_palm`` when untracked or unsure;
+3. crop the depth within r of the palm, on the ROI the crop sphere projects to, dropping flying
+   pixels -> ``no_depth`` when too few points remain (dark or shiny surfaces: the paper's
+   first failure case);
+4. segment the hand in the ROI and label each cropped point hand or object;
+5. move the points to base, drop the robot's own points (the gripper enters the crop during the
+   approach and must never be taken for the object), voxel-downsample;
+6. ``no_object_points`` when too few object points remain.
+
+A frame that fails any step yields a `CloudResult` with ``reason`` set and no clouds to publish.
+"""
+
+from __future__ import annotations
+
+import bisect
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from common import messages as m
+from common.geometry import pose_to_matrix
+from services.perception.cloud import (
+    CameraModel,
+    Roi,
+    crop_sphere,
+    label_points,
+    palm_frame,
+    transform_points,
+    voxel_downsample,
+)
+from services.perception.config import CropConfig, SelfFilterConfig
+from services.perception.segment import SegInput, Segmenter
+
+REASONS = ("bad_frame", "no_body", "no_palm", "no_depth", "no_object_points")
+
+# (q (7,), points (N, 3) base) -> signed distance of each point to the robot's collision model
+RobotDistance = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class CloudResult:
+    """What one frame gave. ``reason`` None means publish; otherwise it names why not."""
+
+    reason: str | None
+    hand_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    object_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    palm_base: np.ndarray | None = None  # (4, 4) palm pose in base
+    roi: Roi | None = None
+    mask: np.ndarray | None = None  # (h, w) bool hand mask of the ROI
+    n_cropped: int = 0
+    n_flying: int = 0
+    n_robot: int = 0
+    detail: str = ""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def decode_color(img: m.Image) -> np.ndarray | None:
+    """The frame's colour as (H, W, 3) RGB uint8, or None when the JPEG does not decode to its size."""
+    if img.encoding == "rgb8":
+        return img.data
+    bgr = cv2.imdecode(np.asarray(img.data), cv2.IMREAD_COLOR)
+    if bgr is None or bgr.shape[:2] != (img.height, img.width):
+        return None
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def check_frame(frame: m.RgbdFrame) -> str | None:
+    """Why a decoded frame cannot be used, or None. (NaN, zero focal lengths and wrong dtypes
+    never get this far: the codec rejects them as decode errors.)"""
+    intr = frame.intrinsics
+    if frame.depth.shape != (intr.height, intr.width):
+        return f"depth {frame.depth.shape} does not match intrinsics {intr.width}x{intr.height}"
+    if (frame.color.height, frame.color.width) != (intr.height, intr.width):
+        return f"color {frame.color.width}x{frame.color.height} does not match intrinsics {intr.width}x{intr.height}"
+    if not (0 <= intr.cx <= intr.width and 0 <= intr.cy <= intr.height):
+        return f"principal point ({intr.cx}, {intr.cy}) lies outside the {intr.width}x{intr.height} image"
+    return None
+
+
+def body_keypoints(body: m.BodyFrame, min_conf: float) -> dict[str, np.ndarray] | None:
+    """Keypoints (camera frame) confident enough to use; None when the palm is not among them."""
+    if not body.tracked:
+        return None
+    kp = {k: np.asarray(v.position, dtype=np.float64) for k, v in body.keypoints.items() if v.confidence >= min_conf}
+    if "palm" not in kp or kp["palm"][2] <= 0.0:
+        return None
+    return kp
+
+
+class Extractor:
+    """Per-frame hand/object cloud extraction with a chosen segmenter and optional self-filter."""
+
+    def __init__(
+        self,
+        segmenter: Segmenter,
+        crop: CropConfig | None = None,
+        self_filter: SelfFilterConfig | None = None,
+        robot_distance: RobotDistance | None = None,
+    ) -> None:
+        self.segmenter = segmenter
+        self.crop = crop or CropConfig()
+        self.self_filter = self_filter or SelfFilterConfig()
+        self.robot_distance = robot_distance
+
+    def process(self, frame: m.RgbdFrame, body: m.BodyFrame | None, robot_q: np.ndarray | None = None) -> CloudResult:
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        bad = check_frame(frame)
+        if bad is not None:
+            return CloudResult("bad_frame", detail=bad)
+        if body is None:
+            return CloudResult("no_body")
+        c = self.crop
+        kp = body_keypoints(body, c.palm_min_confidence)
+        if kp is None:
+            return CloudResult("no_palm", detail="hand not tracked or palm unsure")
+        cam = CameraModel.from_msg(frame.intrinsics)
+        crop = crop_sphere(
+            frame.depth, cam, kp["palm"], c.radius_m, min_depth_m=c.min_depth_m, max_depth_m=c.max_depth_m,
+            flying_jump_m=c.flying_jump_m if c.flying_filter else None, flying_rel=c.flying_rel, max_side=c.max_roi_side,
+        )
+        if crop is None:
+            return CloudResult("no_palm", detail="palm crop sphere is off the image")
+        t1 = time.perf_counter()
+        timings["crop"] = (t1 - t0) * 1e3
+        if len(crop.points) < c.min_depth_points:
+            return CloudResult("no_depth", roi=crop.roi, n_cropped=len(crop.points), n_flying=crop.flying,
+                               detail=f"{len(crop.points)} depth points within {c.radius_m} m of the palm")
+        color = decode_color(frame.color)
+        if color is None:
+            return CloudResult("bad_frame", detail="jpeg color does not decode to the frame's size")
+        inp = SegInput(color=color[crop.roi.slices], depth_m=crop.depth_m, roi=crop.roi, cam=cam, keypoints=kp)
+        mask = self.segmenter.mask(inp)
+        is_hand = label_points(mask, crop.pixels)
+        t2 = time.perf_counter()
+        timings["segment"] = (t2 - t1) * 1e3
+
+        T_base_cam = pose_to_matrix(frame.camera_pose)
+        pts = transform_points(T_base_cam, crop.points)
+        n_robot = 0
+        sf = self.self_filter
+        if sf.enabled and robot_q is not None and self.robot_distance is not None and len(pts):
+            keep = self.robot_distance(np.asarray(robot_q, dtype=np.float64), pts) > sf.margin_m
+            n_robot = int((~keep).sum())
+            pts, is_hand = pts[keep], is_hand[keep]
+        hand = voxel_downsample(pts[is_hand], c.voxel_m)
+        obj = voxel_downsample(pts[~is_hand], c.voxel_m)
+        palm_base = T_base_cam @ palm_frame(kp, kp["palm"])
+        timings["clouds"] = (time.perf_counter() - t2) * 1e3
+        reason = None
+        detail = ""
+        if len(obj) < c.min_object_points:
+            reason = "no_object_points"
+            detail = f"{len(obj)} object points after labelling and self-filtering"
+        return CloudResult(
+            reason, hand, obj, palm_base, crop.roi, mask, len(crop.points), crop.flying, n_robot, detail, timings
+        )
+
+
+class BodyMatcher:
+    """Matches RGBD frames to body frames by stamp: body tracking runs late (about 0.2 s on the
+    Kinect), so it keeps a short history and lets a frame wait for its body frame.
+
+    ``match`` answers ("matched", body), ("wait", None) while a later body frame may still
+    arrive, or ("no_body", None).
+    """
+
+    def __init__(self, max_dt_ns: int, wait_ns: int, history: int = 32) -> None:
+        self.max_dt_ns = int(max_dt_ns)
+        self.wait_ns = int(wait_ns)
+        self._bodies: deque[m.BodyFrame] = deque(maxlen=history)
+        self._stamps: deque[int] = deque(maxlen=history)
+
+    def add(self, body: m.BodyFrame) -> None:
+        s = body.header.stamp_ns
+        if self._stamps and s <= self._stamps[-1]:
+            if s == self._stamps[-1]:
+                self._bodies[-1] = body
+                return
+            # out-of-order arrival: rebuild sorted (rare; history is short)
+            items = sorted(list(zip(self._stamps, self._bodies)) + [(s, body)], key=lambda x: x[0])
+            items = items[-self._bodies.maxlen:]  # type: ignore[operator]
+            self._stamps = deque([i[0] for i in items], maxlen=self._stamps.maxlen)
+            self._bodies = deque([i[1] for i in items], maxlen=self._bodies.maxlen)
+            return
+        self._stamps.append(s)
+        self._bodies.append(body)
+
+    def match(self, stamp_ns: int, now_ns: int) -> tuple[str, m.BodyFrame | None]:
+        stamps = list(self._stamps)
+        i = bisect.bisect_left(stamps, stamp_ns)
+        best, best_dt = None, None
+        for j in (i - 1, i):
+            if 0 <= j < len(stamps):
+                dt = abs(stamps[j] - stamp_ns)
+                if best_dt is None or dt < best_dt:
+                    best, best_dt = j, dt
+        if best is not None and best_dt <= self.max_dt_ns:
+            # A nearer body frame may still be on its way while the newest one is older than us.
+            if stamps[-1] >= stamp_ns or now_ns - stamp_ns >= self.wait_ns or best_dt == 0:
+                return "matched", self._bodies[best]
+            return "wait", None
+        if (not stamps or stamps[-1] < stamp_ns + self.max_dt_ns) and now_ns - stamp_ns < self.wait_ns:
+            return "wait", None
+        return "no_body", None

@@ -1,0 +1,176 @@
+"""Hand segmenters: the ROI of a frame in, a boolean hand mask of the ROI out.
+
+`pipeline.py` labels each cropped point hand or object by the mask at its pixel (the paper's
+step (d) -> (e)). Three segmenters behind one interface, chosen by ``segmenter`` in the config:
+
+- `NetSegmenter` (``net``): the trained FCN of `net.py` on the ROI resized to a fixed square
+  (160x160), so its cost does not depend on the camera resolution. The default when a
+  checkpoint is present.
+- `DepthSegmenter` (``depth``): a non-learned FALLBACK. Points within a few centimetres of the
+  tracked hand skeleton (forearm -> wrist -> palm -> hand tip, palm -> thumb) are hand. It needs
+  no training and errs on the safe side (object points near the fingers become hand, so fewer
+  grasps, not grasps into fingers), but it is only as good as the body tracker's keypoints.
+- `ColorSegmenter` (``color``): a non-learned FALLBACK. Skin-coloured pixels (YCrCb box) that are
+  also near the tracked skeleton. Fails for gloves, sleeves and skin-coloured objects.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from common.errors import ConfigError
+from services.perception.cloud import CameraModel, Roi
+
+SKELETON = (("wrist", "palm"), ("palm", "hand_tip"), ("palm", "thumb"), ("wrist", "thumb"))
+
+
+@dataclass(frozen=True)
+class SegInput:
+    """What a segmenter sees of one frame: the ROI's colour and depth, and the keypoints."""
+
+    color: np.ndarray  # (h, w, 3) uint8 RGB of the ROI
+    depth_m: np.ndarray  # (h, w) float32 metres, 0 = none
+    roi: Roi
+    cam: CameraModel
+    keypoints: dict[str, np.ndarray]  # camera frame; at least "palm"
+
+
+class Segmenter(ABC):
+    name: str = "?"
+
+    @abstractmethod
+    def mask(self, inp: SegInput) -> np.ndarray:
+        """(h, w) bool hand mask of the ROI."""
+
+
+def _valid_points(inp: SegInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, cols, (N, 3) camera-frame points) of the ROI cells with depth."""
+    rows, cols = np.nonzero(inp.depth_m > 0)
+    z = inp.depth_m[rows, cols]
+    r, cam = inp.roi, inp.cam
+    x = (cols * r.step + r.x0 - cam.cx).astype(np.float32) * z / np.float32(cam.fx)
+    y = (rows * r.step + r.y0 - cam.cy).astype(np.float32) * z / np.float32(cam.fy)
+    return rows, cols, np.stack([x, y, z], axis=1)
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
+
+
+def skeleton_distance(points: np.ndarray, kp: dict[str, np.ndarray], forearm_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Distances of (..., 3) points to the palm and to the finger/forearm segments of the skeleton."""
+    palm = np.asarray(kp["palm"], dtype=np.float32)
+    d_palm = np.linalg.norm(points - palm, axis=-1)
+    d_seg = np.full(points.shape[:-1], np.inf, dtype=np.float32)
+    for a, b in SKELETON:
+        if a in kp and b in kp:
+            d_seg = np.minimum(d_seg, _segment_distance(points, np.asarray(kp[a], np.float32), np.asarray(kp[b], np.float32)))
+    if "wrist" in kp and forearm_m > 0:
+        w = np.asarray(kp["wrist"], np.float32)
+        axis = w - palm
+        n = float(np.linalg.norm(axis))
+        if n > 1e-6:
+            elbow = w + axis / n * forearm_m
+            d_seg = np.minimum(d_seg, _segment_distance(points, w, elbow))
+    return d_palm, d_seg
+
+
+class DepthSegmenter(Segmenter):
+    """Fallback: hand = within ``finger_radius_m`` of the skeleton or ``palm_radius_m`` of the palm."""
+
+    name = "depth"
+
+    def __init__(self, finger_radius_m: float = 0.045, palm_radius_m: float = 0.06, forearm_m: float = 0.25) -> None:
+        self.finger_radius_m = finger_radius_m
+        self.palm_radius_m = palm_radius_m
+        self.forearm_m = forearm_m
+
+    def mask(self, inp: SegInput) -> np.ndarray:
+        rows, cols, pts = _valid_points(inp)
+        d_palm, d_seg = skeleton_distance(pts, inp.keypoints, self.forearm_m)
+        out = np.zeros(inp.depth_m.shape, dtype=bool)
+        out[rows, cols] = (d_palm <= self.palm_radius_m) | (d_seg <= self.finger_radius_m)
+        return out
+
+
+class ColorSegmenter(Segmenter):
+    """Fallback: skin-coloured pixels (YCrCb box) within a loose radius of the hand skeleton."""
+
+    name = "color"
+
+    def __init__(self, cr=(135, 180), cb=(85, 135), y_min: int = 40, near_m: float = 0.08, forearm_m: float = 0.25) -> None:
+        self.lo = np.array([y_min, cr[0], cb[0]], dtype=np.uint8)
+        self.hi = np.array([255, cr[1], cb[1]], dtype=np.uint8)
+        self.near_m = near_m
+        self.forearm_m = forearm_m
+
+    def mask(self, inp: SegInput) -> np.ndarray:
+        ycc = cv2.cvtColor(np.ascontiguousarray(inp.color), cv2.COLOR_RGB2YCrCb)
+        skin = cv2.inRange(ycc, self.lo, self.hi) > 0
+        skin = cv2.morphologyEx(skin.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+        rows, cols, pts = _valid_points(inp)
+        d_palm, d_seg = skeleton_distance(pts, inp.keypoints, self.forearm_m)
+        near = np.zeros(inp.depth_m.shape, dtype=bool)
+        near[rows, cols] = np.minimum(d_palm, d_seg) <= self.near_m
+        return skin & near
+
+
+class NetSegmenter(Segmenter):
+    """The trained FCN on the ROI resized to its fixed square input."""
+
+    name = "net"
+
+    def __init__(self, checkpoint: Path, device: str = "auto", threshold: float = 0.5, threads: int = 1) -> None:
+        import torch  # torch only where the net is used: the fallbacks run without it
+
+        from services.perception.net import fold_batchnorm, load_checkpoint, resolve_device
+
+        self._torch = torch
+        if threads and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+        self.device = resolve_device(device)
+        model, meta = load_checkpoint(checkpoint, self.device)
+        self.model = fold_batchnorm(model)
+        self.arch = meta["arch"]
+        self.size = meta["input_size"]
+        self.logit_threshold = float(np.log(threshold / (1.0 - threshold)))
+        self.info = meta["info"]
+
+    def logits(self, images: np.ndarray) -> np.ndarray:
+        """(B, S, S, 3) uint8 at the input size -> (B, S, S) float32 logits."""
+        torch = self._torch
+        x = torch.from_numpy(np.ascontiguousarray(images)).to(self.device).permute(0, 3, 1, 2).float()
+        with torch.inference_mode():
+            y = self.model(x)[:, 0]
+        return y.float().cpu().numpy()
+
+    def mask(self, inp: SegInput) -> np.ndarray:
+        h, w = inp.color.shape[:2]
+        img = cv2.resize(np.ascontiguousarray(inp.color), (self.size, self.size), interpolation=cv2.INTER_AREA)
+        logit = self.logits(img[None])[0]
+        # Resize logits, not the binary mask: a smoother boundary at the ROI's resolution.
+        full = cv2.resize(logit, (w, h), interpolation=cv2.INTER_LINEAR)
+        return full > self.logit_threshold
+
+
+def make_segmenter(cfg) -> Segmenter:
+    """The segmenter a `PerceptionConfig` asks for (``auto``: the net if its checkpoint exists)."""
+    kind = cfg.segmenter
+    if kind == "auto":
+        kind = "net" if Path(cfg.net.checkpoint).is_file() else "depth"
+    if kind == "net":
+        return NetSegmenter(cfg.net.checkpoint, cfg.net.device, cfg.net.threshold, cfg.net.threads)
+    if kind == "depth":
+        d = cfg.depth_seg
+        return DepthSegmenter(d.finger_radius_m, d.palm_radius_m, d.forearm_m)
+    if kind == "color":
+        c = cfg.color
+        return ColorSegmenter((c.cr_min, c.cr_max), (c.cb_min, c.cb_max), c.y_min, forearm_m=cfg.depth_seg.forearm_m)
+    raise ConfigError(f"unknown segmenter {kind!r}: use auto, net, depth or color")

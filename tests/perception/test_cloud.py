@@ -1,0 +1,133 @@
+"""Crop, projection, labelling and cloud clean-up on synthetic frames with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common import codec
+from common import messages as m
+from common.errors import DecodeError
+from common.geometry import make_transform, rot_axis
+from services.perception import synthetic as syn
+from services.perception.cloud import (
+    CameraModel,
+    backproject,
+    crop_sphere,
+    depth_to_meters,
+    flying_pixels,
+    label_points,
+    project,
+    sphere_roi,
+    transform_points,
+    voxel_downsample,
+)
+
+CAM = CameraModel.from_msg(syn.intrinsics(640, 360))
+
+
+def test_sphere_roi_contains_every_projected_point_of_the_sphere():
+    rng = np.random.default_rng(0)
+    for center in ([0.0, 0.0, 0.8], [0.3, -0.1, 0.5], [-0.4, 0.2, 0.3], [0.0, 0.0, 0.25]):
+        c = np.array(center)
+        roi = sphere_roi(c, 0.2, CAM)
+        assert roi is not None
+        dirs = rng.normal(size=(5000, 3))
+        pts = c + 0.2 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True) * rng.uniform(0, 1, (5000, 1)) ** (1 / 3)
+        pts = pts[pts[:, 2] > 0.05]
+        uv = project(pts, CAM)
+        on = (uv[:, 0] >= 0) & (uv[:, 0] < CAM.width) & (uv[:, 1] >= 0) & (uv[:, 1] < CAM.height)
+        u, v = np.floor(uv[on]).T
+        assert (u >= roi.x0).all() and (u < roi.x1).all() and (v >= roi.y0).all() and (v < roi.y1).all()
+
+
+def test_sphere_roi_is_small_for_a_far_palm_and_none_behind_the_camera():
+    roi = sphere_roi(np.array([0.0, 0.0, 1.0]), 0.2, CAM)
+    # 0.4 m wide sphere at 0.8-1.2 m: about 2 * 0.2 / 0.8 * fx pixels
+    assert roi.width < 2 * 0.2 / 0.8 * CAM.fx + 4
+    assert sphere_roi(np.array([0.0, 0.0, -0.5]), 0.2, CAM) is None
+    assert sphere_roi(np.array([50.0, 0.0, 1.0]), 0.2, CAM) is None
+
+
+def test_backproject_then_project_returns_the_pixels():
+    depth = np.full((360, 640), 1.25, dtype=np.float32)
+    pts = backproject(depth, CAM).reshape(-1, 3)
+    uv = project(pts, CAM)
+    vv, uu = np.mgrid[0:360, 0:640]
+    assert np.allclose(uv[:, 0], uu.ravel(), atol=1e-3)
+    assert np.allclose(uv[:, 1], vv.ravel(), atol=1e-3)
+    assert np.allclose(pts[:, 2], 1.25)
+
+
+def test_crop_keeps_exactly_the_points_within_the_radius():
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene)
+    palm = scene.keypoints["palm"]
+    crop = crop_sphere(frame.depth, CAM, palm, 0.2)
+    full = backproject(depth_to_meters(frame.depth), CAM)
+    inside = np.linalg.norm(full - palm.astype(np.float32), axis=-1) <= 0.2
+    assert len(crop.points) == int(inside.sum())
+    rows, cols = crop.pixels.T
+    assert inside[rows + crop.roi.y0, cols + crop.roi.x0].all()
+    # the far wall is never inside, and every hand and object pixel near the palm is
+    assert (lab[rows + crop.roi.y0, cols + crop.roi.x0] != 0).all()
+    assert np.allclose(crop.points, full[rows + crop.roi.y0, cols + crop.roi.x0], atol=1e-5)
+
+
+def test_crop_reads_only_the_roi_so_its_size_does_not_follow_the_resolution():
+    scene = syn.hand_scene()
+    small, _, _ = syn.frame_messages(scene, 640, 360)
+    big, _, _ = syn.frame_messages(scene, 1280, 720)
+    c_small = crop_sphere(small.depth, CameraModel.from_msg(small.intrinsics), scene.keypoints["palm"], 0.2, max_side=400)
+    c_big = crop_sphere(big.depth, CameraModel.from_msg(big.intrinsics), scene.keypoints["palm"], 0.2, max_side=400)
+    assert c_small.roi.step == 1 and c_big.roi.step == 2
+    assert max(c_big.roi.width, c_big.roi.height) <= 400
+    assert 0.8 < len(c_big.points) / len(c_small.points) < 1.25
+    # strided cells still map back to the right image pixels
+    rows, cols = c_big.roi.to_image(c_big.pixels).T
+    cam = CameraModel.from_msg(big.intrinsics)
+    full = backproject(depth_to_meters(big.depth), cam)
+    assert np.allclose(c_big.points, full[rows, cols], atol=1e-5)
+
+
+def test_flying_pixels_between_surfaces_are_removed_and_edges_kept():
+    d = np.full((20, 20), 2.0, dtype=np.float32)
+    d[:, :10] = 1.0  # a foreground surface on the left
+    d[5, 10] = 1.5  # a flying pixel in the gap
+    d[12, 15] = 1.0  # an isolated speck on the background
+    fly = flying_pixels(d, 0.02, 0.02)
+    assert fly[5, 10] and fly[12, 15]
+    assert not fly[:, 9].any()  # the foreground's own edge column stays
+    assert not fly[:, :9].any() and fly.sum() == 2
+
+
+def test_voxel_downsample_means_per_voxel():
+    pts = np.array([[0.001, 0.001, 0.001], [0.003, 0.003, 0.003], [0.011, 0.0, 0.0]], dtype=np.float32)
+    out = voxel_downsample(pts, 0.01)
+    assert len(out) == 2
+    assert np.allclose(sorted(out[:, 0]), [0.002, 0.011], atol=1e-6)
+    assert voxel_downsample(pts, 0.0) is pts
+
+
+def test_label_points_and_transform():
+    mask = np.zeros((4, 5), dtype=bool)
+    mask[1, 2] = True
+    pix = np.array([[1, 2], [0, 0], [3, 4]])
+    assert label_points(mask, pix).tolist() == [True, False, False]
+    T = make_transform(rot_axis("z", np.pi / 2), np.array([1.0, 0.0, 0.0]))
+    out = transform_points(T, np.array([[1.0, 0.0, 0.0]], dtype=np.float32))
+    assert np.allclose(out, [[1.0, 1.0, 0.0]], atol=1e-6)
+
+
+def test_codec_rejects_zero_intrinsics_and_nan_pose():
+    frame, _, _ = syn.frame_messages(syn.hand_scene(), 64, 36)
+    raw = codec.encode(frame)
+    bad = frame.model_copy(deep=True)
+    object.__setattr__(bad.intrinsics, "fx", 0.0)
+    with pytest.raises(DecodeError):
+        codec.decode(codec.encode(bad), m.RgbdFrame)
+    bad = frame.model_copy(deep=True)
+    object.__setattr__(bad.camera_pose, "position", (float("nan"), 0.0, 0.0))
+    with pytest.raises(DecodeError):
+        codec.decode(codec.encode(bad), m.RgbdFrame)
+    assert codec.decode(raw, m.RgbdFrame).depth.shape == (36, 64)

@@ -1,0 +1,117 @@
+"""The per-frame pipeline on synthetic frames: labels, base frame, self-filter, reasons, matching."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common import messages as m
+from common.geometry import make_transform, rot_axis, transform_points
+from services.perception import synthetic as syn
+from services.perception.config import CropConfig
+from services.perception.pipeline import BodyMatcher, Extractor
+from services.perception.segment import DepthSegmenter, SegInput, Segmenter
+
+T_BASE_CAM = make_transform(rot_axis("x", -2.0) @ rot_axis("z", 0.3), np.array([1.2, -0.4, 0.9]))
+
+
+class TruthSegmenter(Segmenter):
+    """The mask the ideal network would give: the scene's own hand labels."""
+
+    name = "truth"
+
+    def __init__(self, labels: np.ndarray) -> None:
+        self.labels = labels
+
+    def mask(self, inp: SegInput) -> np.ndarray:
+        return self.labels[inp.roi.slices] == syn.HAND
+
+
+def _truth_points(frame, lab, palm, radius=0.2):
+    from services.perception.cloud import CameraModel, backproject, depth_to_meters
+
+    pts = backproject(depth_to_meters(frame.depth), CameraModel.from_msg(frame.intrinsics))
+    inside = np.linalg.norm(pts - palm.astype(np.float32), axis=-1) <= radius
+    return {k: transform_points(T_BASE_CAM, pts[inside & (lab == k)].astype(np.float64)) for k in (1, 2, 3)}
+
+
+def test_ideal_mask_gives_the_true_hand_and_object_points_in_base():
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene, T_base_cam=T_BASE_CAM)
+    ex = Extractor(TruthSegmenter(lab), CropConfig(voxel_m=0.0, flying_filter=False))
+    res = ex.process(frame, body)
+    assert res.reason is None
+    truth = _truth_points(frame, lab, scene.keypoints["palm"])
+    assert len(res.hand_points) == len(truth[1]) and len(res.object_points) == len(truth[2])
+    assert np.allclose(np.sort(res.object_points[:, 0]), np.sort(truth[2][:, 0]), atol=1e-4)
+    assert np.allclose(res.palm_base[:3, 3], transform_points(T_BASE_CAM, scene.keypoints["palm"][None])[0], atol=1e-6)
+    assert np.allclose(res.palm_base[:3, :3] @ res.palm_base[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_robot_points_are_removed_with_the_robot_model():
+    scene = syn.hand_scene(with_robot=True)
+    frame, body, lab = syn.frame_messages(scene, T_base_cam=T_BASE_CAM)
+    robot = np.array([transform_points(T_BASE_CAM, c[None])[0] for c, r, k in scene.spheres if k == syn.ROBOT])
+    radii = np.array([r for c, r, k in scene.spheres if k == syn.ROBOT])
+
+    def robot_distance(q, pts):  # a sphere model of the gripper, as common/robot's SphereModel gives
+        return (np.linalg.norm(pts[:, None] - robot[None], axis=-1) - radii).min(axis=1)
+
+    truth = _truth_points(frame, lab, scene.keypoints["palm"])
+    assert len(truth[3]) > 50  # the gripper is in the crop
+    kw = dict(crop=CropConfig(voxel_m=0.0, flying_filter=False))
+    kept = Extractor(TruthSegmenter(lab), **kw).process(frame, body, np.zeros(7))
+    assert len(kept.object_points) == len(truth[2]) + len(truth[3])  # unfiltered: robot counts as object
+    res = Extractor(TruthSegmenter(lab), robot_distance=robot_distance, **kw).process(frame, body, np.zeros(7))
+    assert res.n_robot >= len(truth[3])
+    assert robot_distance(None, res.object_points.astype(np.float64)).min() > 0.02
+    assert len(res.object_points) >= 0.8 * len(truth[2])
+
+
+def test_depth_fallback_never_calls_the_hand_an_object_on_the_synthetic_hand():
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene)
+    res = Extractor(DepthSegmenter(), CropConfig(voxel_m=0.0)).process(frame, body)
+    roi_lab = lab[res.roi.slices]
+    hand = roi_lab == syn.HAND
+    valid = frame.depth[res.roi.slices] < 1200
+    assert (res.mask & hand).sum() / (hand & valid).sum() > 0.97
+    assert res.reason is None and len(res.object_points) > 100
+
+
+def test_reasons_for_frames_that_give_no_clouds():
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene)
+    ex = Extractor(DepthSegmenter(), CropConfig())
+    assert ex.process(frame, None).reason == "no_body"
+    lost = body.model_copy(update={"tracked": False})
+    assert ex.process(frame, lost).reason == "no_palm"
+    unsure = body.model_copy(deep=True)
+    unsure.keypoints["palm"].confidence = 0.1
+    assert ex.process(frame, unsure).reason == "no_palm"
+    dark = frame.model_copy(update={"depth": np.zeros_like(frame.depth)})
+    assert ex.process(dark, body).reason == "no_depth"
+    bare = syn.frame_messages(syn.hand_scene(with_object=False))
+    assert ex.process(bare[0], bare[1]).reason == "no_object_points"
+    wrong = frame.model_copy(update={"intrinsics": syn.intrinsics(320, 180)})
+    assert ex.process(wrong, body).reason == "bad_frame"
+
+
+def _body(stamp):
+    return m.BodyFrame(header=m.Header(stamp_ns=stamp), tracked=True)
+
+
+def test_body_matcher_waits_for_late_body_frames_and_matches_by_stamp():
+    ms = 1_000_000
+    bm = BodyMatcher(max_dt_ns=20 * ms, wait_ns=300 * ms)
+    assert bm.match(1000 * ms, 1001 * ms)[0] == "wait"  # nothing yet, still young
+    assert bm.match(1000 * ms, 1400 * ms)[0] == "no_body"  # waited too long
+    for s in (900, 967, 1033):
+        bm.add(_body(s * ms))
+    st, b = bm.match(1030 * ms, 1100 * ms)
+    assert st == "matched" and b.header.stamp_ns == 1033 * ms
+    st, b = bm.match(970 * ms, 1100 * ms)
+    assert st == "matched" and b.header.stamp_ns == 967 * ms
+    assert bm.match(1500 * ms, 1510 * ms)[0] == "wait"
+    assert bm.match(1500 * ms, 1900 * ms)[0] == "no_body"
+    bm.add(_body(950 * ms))  # out of order
+    assert bm.match(951 * ms, 1100 * ms)[1].header.stamp_ns == 950 * ms
