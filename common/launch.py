@@ -1,0 +1,346 @@
+"""`handover up` and `handover demo`: every service as its own process on this machine.
+
+`up` is a small supervisor (think roslaunch + systemd's Restart=on-failure): it starts each
+service as a separate process on the local zenoh peer network, waits for its health token,
+shows live loop rates from ``metrics/<service>``, restarts a process that dies (and says so),
+and stops everything cleanly on Ctrl-C.
+
+`demo` runs one simulated handover end to end on top of the same supervisor: sim, perception,
+grasping, planner, control and the recorder. It prints a live progress line with the task state,
+and at the end the outcome, time to handover and grasp attempts; `runs/<stamp>/` gets the MCAP
+recording, a picture of the camera view at the moment of grasp choice and a timeline plot
+(`common/report.py`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common import messages as m
+from common.bus import Bus
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# name -> python module run with `python -m`; order is start order.
+SERVICES: dict[str, str] = {
+    "sim": "services.sim.service",
+    "perception": "services.perception.service",
+    "grasping": "services.grasping.service",
+    "planner": "services.planner.service",
+    "control": "services.control.service",
+}
+PROFILES: dict[str, list[str]] = {
+    "sim": ["sim", "perception", "grasping", "planner", "control"],
+    "camera": ["perception", "grasping"],
+    "planning": ["planner"],
+    "realtime": ["control"],
+}
+
+
+@dataclass
+class Managed:
+    name: str
+    cmd: list[str]
+    log_path: Path
+    restart: bool = True
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    started_at: float = 0.0
+    exit_codes: list[int] = field(default_factory=list)
+
+    def start(self, env: dict) -> None:
+        log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(self.cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                     start_new_session=True)
+        log.close()
+        self.started_at = time.monotonic()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout: float = 5.0) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+class Supervisor:
+    """Starts, watches and restarts service processes; stops them all on close()."""
+
+    def __init__(self, bus: Bus, log_dir: Path, zenoh_config: str | None, quiet: bool = False):
+        self.bus = bus
+        self.log_dir = log_dir
+        self.zenoh_config = zenoh_config
+        self.quiet = quiet
+        self.procs: dict[str, Managed] = {}
+        self.metrics: dict[str, m.ServiceMetrics] = {}
+        self.events: list[str] = []
+        self._lock = threading.Lock()
+        log_dir.mkdir(parents=True, exist_ok=True)
+        bus.subscribe_raw(bus.keys.key("metrics/*"), self._on_metrics)
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.env.setdefault("MUJOCO_GL", "egl")
+        self.env.setdefault("LP_NUM_THREADS", "1")
+        self.env.setdefault("OMP_NUM_THREADS", "1")
+
+    def _on_metrics(self, sample) -> None:
+        from common import codec
+        from common.errors import DecodeError
+
+        try:
+            msg = codec.decode(sample.payload.to_bytes(), m.ServiceMetrics)
+        except DecodeError:
+            return
+        with self._lock:
+            self.metrics[msg.service] = msg
+
+    def add(self, name: str, cmd: list[str], restart: bool = True) -> Managed:
+        full = list(cmd)
+        if self.zenoh_config:
+            full += ["--zenoh-config", self.zenoh_config]
+        full += ["--cell", self.bus.keys.cell]
+        mp = Managed(name, full, self.log_dir / f"{name}.log", restart)
+        self.procs[name] = mp
+        mp.start(self.env)
+        return mp
+
+    def say(self, text: str) -> None:
+        self.events.append(text)
+        if not self.quiet:
+            print(f"\r\033[K[handover] {text}", file=sys.stderr, flush=True)
+
+    def wait_healthy(self, names: list[str], timeout: float = 60.0) -> list[str]:
+        """Wait for every health token; returns the names still missing at the timeout."""
+        deadline = time.monotonic() + timeout
+        missing = list(names)
+        while missing and time.monotonic() < deadline:
+            live = set(self.bus.live_services(timeout=0.5))
+            missing = [n for n in names if n not in live]
+            for n in missing:
+                p = self.procs.get(n)
+                if p is not None and not p.alive() and not p.restart:
+                    return missing
+            if missing:
+                time.sleep(0.2)
+        return missing
+
+    def watch_once(self) -> None:
+        """Restart what died. A process that exits 0 on its own is done, not dead."""
+        for p in self.procs.values():
+            if p.proc is None or p.alive():
+                continue
+            code = p.proc.returncode
+            if p.restart and code != 0:
+                p.exit_codes.append(code)
+                p.restarts += 1
+                self.say(f"{p.name} died (exit {code}); restarting it (restart #{p.restarts}); log: {p.log_path}")
+                p.start(self.env)
+
+    def rates_line(self) -> str:
+        with self._lock:
+            parts = []
+            for name in self.procs:
+                met = self.metrics.get(name)
+                state = "up" if self.procs[name].alive() else "down"
+                parts.append(f"{name} {met.loop_hz:.0f}Hz" if met and state == "up" else f"{name} {state}")
+            return "  ".join(parts)
+
+    def close(self) -> None:
+        for p in reversed(list(self.procs.values())):
+            p.stop()
+
+
+def _common_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cell", default="cell0", help="robot cell (keys under handover/<cell>/)")
+    p.add_argument("--zenoh-config", metavar="FILE.json5", help="zenoh config for every process (default: local peer)")
+
+
+def service_command(name: str, sim_time: bool, extra: list[str] | None = None) -> list[str]:
+    cmd = [sys.executable, "-m", SERVICES[name]]
+    if sim_time and name != "sim":
+        cmd.append("--sim-time")
+    return cmd + list(extra or [])
+
+
+def up_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="handover up", description=(
+        "Start the services as separate processes on this machine (peer mode on loopback, no router),\n"
+        "wait for their health tokens, show live rates, restart any that dies, stop all on Ctrl-C.\n"
+        "Profiles: sim (everything, sim time), camera (perception+grasping), planning, realtime."),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--profile", default="sim", choices=sorted(PROFILES))
+    p.add_argument("--services", nargs="*", help="only these services (names: %s)" % ", ".join(SERVICES))
+    p.add_argument("--log-dir", default="runs/up", help="one log file per service (default runs/up)")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = until Ctrl-C)")
+    _common_args(p)
+    args = p.parse_args(argv)
+    names = args.services or PROFILES[args.profile]
+    unknown = [n for n in names if n not in SERVICES]
+    if unknown:
+        print(f"handover up: unknown services {unknown}; known: {list(SERVICES)}", file=sys.stderr)
+        return 2
+    sim_time = args.profile == "sim"
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    with Bus.open(args.zenoh_config, args.cell) as bus:
+        sup = Supervisor(bus, Path(args.log_dir), args.zenoh_config)
+        try:
+            for n in names:
+                sup.add(n, service_command(n, sim_time))
+            missing = sup.wait_healthy(names, timeout=90)
+            if missing:
+                sup.say(f"not healthy after 90 s: {missing} (see their logs in {args.log_dir})")
+            else:
+                sup.say(f"all up: {', '.join(names)} (Ctrl-C stops them)")
+            t0 = time.monotonic()
+            while not stop.wait(1.0):
+                sup.watch_once()
+                print(f"\r\033[K{sup.rates_line()}", end="", file=sys.stderr, flush=True)
+                if args.duration and time.monotonic() - t0 > args.duration:
+                    break
+        finally:
+            print("", file=sys.stderr)
+            sup.say("stopping")
+            sup.close()
+    return 0
+
+
+@dataclass
+class DemoResult:
+    scenario: str
+    object: str
+    seed: int
+    success: bool
+    flags: list[str]
+    time_s: float | None
+    attempts: int
+    run_dir: str
+    rtf: float
+    latency_ms: list[float] = field(default_factory=list)
+
+    def episode(self) -> dict:
+        return {"scenario": self.scenario, "object": self.object, "seed": self.seed, "success": self.success,
+                "flags": self.flags, "time_s": self.time_s, "attempts": self.attempts}
+
+
+def run_episode(bus: Bus, run_dir: Path, scenario: str, seed: int, obj: str | None, zenoh_config: str | None,
+                timeout_s: float, extra: dict[str, list[str]] | None = None, quiet: bool = False,
+                record: bool = True) -> DemoResult:
+    """Start every service plus the recorder, run one episode of `scenario`, stop them all."""
+    extra = extra or {}
+    sup = Supervisor(bus, run_dir / "logs", zenoh_config, quiet=quiet)
+    episode = bus.subscribe("sim/episode", m.EpisodeEvent, queue=16)
+    status = bus.subscribe("planner/status", m.TaskStatus)
+    clock = bus.subscribe("clock", m.Clock)
+    commands = bus.subscribe("planner/command", m.MotionCommand, queue=64)
+    latency: list[float] = []
+    try:
+        if record:
+            sup.add("recorder", [sys.executable, "-m", "common.cli", "record", "-o", str(run_dir / "demo.mcap")],
+                    restart=False)
+        for n in ["perception", "grasping", "planner", "control"]:
+            sup.add(n, service_command(n, True, extra.get(n)))
+        missing = sup.wait_healthy(["perception", "grasping", "planner", "control"] + (["recorder"] if record else []),
+                                   timeout=120)
+        if missing:
+            raise RuntimeError(f"services not healthy: {missing}; logs in {run_dir / 'logs'}")
+        sim_cmd = service_command("sim", True, ["--scenario", scenario, "--seed", str(seed), "--episodes", "1"]
+                                  + (["--object", obj] if obj else []) + extra.get("sim", []))
+        sup.add("sim", sim_cmd, restart=False)
+        t0 = time.monotonic()
+        end: m.EpisodeEvent | None = None
+        start: m.EpisodeEvent | None = None
+        while time.monotonic() - t0 < timeout_s:
+            for ev in episode.drain():
+                if ev.event == "start":
+                    start = ev
+                if ev.event == "end":
+                    end = ev
+            if end is not None:
+                break
+            sup.watch_once()
+            if not sup.procs["sim"].alive() and sup.procs["sim"].proc is not None and end is None:
+                code = sup.procs["sim"].proc.returncode
+                if code not in (0, None):
+                    raise RuntimeError(f"the sim exited with {code}; log: {sup.procs['sim'].log_path}")
+            for cmd in commands.drain():
+                if cmd.header.source_stamp_ns:
+                    latency.append((cmd.header.stamp_ns - cmd.header.source_stamp_ns) * 1e-6)
+            st = status.latest()
+            ck = clock.latest()
+            if not quiet:
+                t_sim = ck.header.stamp_ns * 1e-9 if ck else 0.0
+                line = (f"t={t_sim:5.1f}s rtf={ck.rtf if ck else 0:.2f} task={st.state if st else '-':<10} "
+                        f"attempts={st.attempts if st else 0} {st.reason if st else ''}")
+                print(f"\r\033[K{line[:150]}", end="", file=sys.stderr, flush=True)
+            time.sleep(0.2)
+        if not quiet:
+            print("", file=sys.stderr)
+        ck = clock.latest()
+        if end is None:
+            return DemoResult(scenario, obj or (start.object if start else ""), seed, False, ["timeout"], None,
+                              status.latest().attempts if status.latest() else 0, str(run_dir),
+                              ck.rtf if ck else 0.0, latency)
+        return DemoResult(end.scenario, end.object, end.seed, bool(end.success), list(end.flags),
+                          end.time_to_handover_s, end.attempts, str(run_dir), ck.rtf if ck else 0.0, latency)
+    finally:
+        sup.close()
+
+
+def demo_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="handover demo", description=(
+        "One simulated handover end to end: sim, perception, grasping, planner, control and the\n"
+        "recorder as separate processes. Writes runs/<stamp>/demo.mcap, grasp_choice.png and\n"
+        "timeline.png. List scenarios with `handover sim --list`."),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", default="systematic_banana_flat", help="scenario name (default %(default)s)")
+    p.add_argument("--object", help="object name or path to an OBJ/STL mesh in metres (overrides the scenario's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timeout", type=float, default=240.0, help="wall-clock seconds before giving up")
+    p.add_argument("--json", metavar="FILE", help="write the episode as one entry of `handover eval`'s format")
+    p.add_argument("--runs", default="runs", help="output folder (default runs/)")
+    p.add_argument("--no-report", action="store_true", help="skip the pictures")
+    _common_args(p)
+    args = p.parse_args(argv)
+    run_dir = Path(args.runs) / time.strftime("%Y%m%d-%H%M%S")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    with Bus.open(args.zenoh_config, args.cell) as bus:
+        try:
+            res = run_episode(bus, run_dir, args.scenario, args.seed, args.object, args.zenoh_config, args.timeout)
+        except (RuntimeError, KeyboardInterrupt) as exc:
+            print(f"handover demo: {exc or 'interrupted'}", file=sys.stderr)
+            return 1
+    outcome = "SUCCESS" if res.success else "FAILURE"
+    flags = f" flags={','.join(res.flags)}" if res.flags else ""
+    t = f"{res.time_s:.2f} s" if res.time_s is not None else "-"
+    print(f"{outcome}: {res.object} in {res.scenario} (seed {res.seed}): time to handover {t}, "
+          f"attempts {res.attempts}{flags}, rtf {res.rtf:.2f}")
+    print(f"recording: {run_dir / 'demo.mcap'}")
+    if not args.no_report:
+        try:
+            from common.report import write_report
+
+            for path in write_report(run_dir / "demo.mcap", run_dir):
+                print(f"picture: {path}")
+        except Exception as exc:  # the pictures are a bonus; never lose the outcome over them
+            print(f"(no pictures: {exc})", file=sys.stderr)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res.episode(), indent=2))
+    return 0 if res.success else 1
