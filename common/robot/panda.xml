@@ -57,11 +57,16 @@
           <geom type="box" condim="6" friction="1.5 0.02 0.0002" solref="0.004 1" solimp="0.95 0.99 0.001"/>
         </default>
       </default>
+      <!-- Position servos: force = kp (ctrl - q) - kv qdot, clipped to the torque limit. kv is kept
+           small because it brakes every motion, not only the error: with kv = 40 a joint at its
+           2.175 rad/s velocity limit already spends 87 Nm on it. These gains track a quintic
+           move at the velocity limits within 0.02 rad, with the Euler or implicitfast integrator
+           at 1 or 2 ms steps (tests/robot/test_panda_model.py). -->
       <default class="big_joint">
-        <position kp="4500" kv="450" forcerange="-87 87"/>
+        <position kp="4500" kv="40" forcerange="-87 87"/>
       </default>
       <default class="small_joint">
-        <position kp="2000" kv="200" forcerange="-12 12"/>
+        <position kp="2000" kv="5" forcerange="-12 12"/>
       </default>
       <default class="finger">
         <joint type="slide" axis="0 1 0" range="0 0.04" armature="0.01" damping="10"/>
@@ -200,8 +205,10 @@
     <position name="actuator5" joint="joint5" class="small_joint" ctrlrange="-2.8973 2.8973"/>
     <position name="actuator6" joint="joint6" class="small_joint" ctrlrange="-0.0175 3.7525"/>
     <position name="actuator7" joint="joint7" class="small_joint" ctrlrange="-2.8973 2.8973"/>
-    <!-- Franka Hand: 70 N continuous grasp force. -->
-    <position name="gripper" tendon="finger_split" kp="1000" kv="50" ctrlrange="0 0.08" forcerange="-70 70"/>
+    <!-- Franka Hand: 70 N continuous grasp force; 1000 N/m, so closing on a 5 cm object from a
+         command of 0 squeezes with 50 N. Damping comes from the finger joints (integrated
+         implicitly even by the Euler integrator, unlike an actuator kv on these light fingers). -->
+    <position name="gripper" tendon="finger_split" kp="1000" ctrlrange="0 0.08" forcerange="-70 70"/>
   </actuator>
 
   <keyframe>
