@@ -231,75 +231,126 @@ class DemoResult:
     attempts: int
     run_dir: str
     rtf: float
-    latency_ms: list[float] = field(default_factory=list)
 
     def episode(self) -> dict:
         return {"scenario": self.scenario, "object": self.object, "seed": self.seed, "success": self.success,
                 "flags": self.flags, "time_s": self.time_s, "attempts": self.attempts}
 
 
-def run_episode(bus: Bus, run_dir: Path, scenario: str, seed: int, obj: str | None, zenoh_config: str | None,
-                timeout_s: float, extra: dict[str, list[str]] | None = None, quiet: bool = False,
-                record: bool = True) -> DemoResult:
-    """Start every service plus the recorder, run one episode of `scenario`, stop them all."""
-    extra = extra or {}
-    sup = Supervisor(bus, run_dir / "logs", zenoh_config, quiet=quiet)
-    episode = bus.subscribe("sim/episode", m.EpisodeEvent, queue=16)
-    status = bus.subscribe("planner/status", m.TaskStatus)
-    clock = bus.subscribe("clock", m.Clock)
-    commands = bus.subscribe("planner/command", m.MotionCommand, queue=64)
-    latency: list[float] = []
-    try:
-        if record:
-            sup.add("recorder", [sys.executable, "-m", "common.cli", "record", "-o", str(run_dir / "demo.mcap")],
-                    restart=False)
-        for n in ["perception", "grasping", "planner", "control"]:
-            sup.add(n, service_command(n, True, extra.get(n)))
-        missing = sup.wait_healthy(["perception", "grasping", "planner", "control"] + (["recorder"] if record else []),
-                                   timeout=120)
+class Stack:
+    """The services of a simulated cell (perception, grasping, planner, control, optionally the
+    recorder) kept running across episodes; `episode()` runs the sim for one episode."""
+
+    PIPELINE = ("perception", "grasping", "planner", "control")
+
+    def __init__(self, bus: Bus, run_dir: Path, zenoh_config: str | None,
+                 extra: dict[str, list[str]] | None = None, record: Path | None = None, quiet: bool = False):
+        self.bus = bus
+        self.extra = extra or {}
+        self.quiet = quiet
+        self.sup = Supervisor(bus, run_dir / "logs", zenoh_config, quiet=quiet)
+        self.episodes = bus.subscribe("sim/episode", m.EpisodeEvent, queue=16)
+        self.status = bus.subscribe("planner/status", m.TaskStatus)
+        self.clock = bus.subscribe("clock", m.Clock)
+        self.commands = bus.subscribe_raw(bus.keys.command, self._on_command)
+        self.frames = bus.subscribe_raw(bus.keys.rgbd, self._on_frame)
+        self._frame_wall: dict[int, int] = {}
+        self._seen_sources: set[int] = set()
+        self.latency_sim_ms: list[float] = []
+        self.latency_wall_ms: list[float] = []
+        self._lock = threading.Lock()
+        names = list(self.PIPELINE)
+        if record is not None:
+            self.sup.add("recorder", [sys.executable, "-m", "common.cli", "record", "-o", str(record)], restart=False)
+            names.append("recorder")
+        for n in self.PIPELINE:
+            self.sup.add(n, service_command(n, True, self.extra.get(n)))
+        missing = self.sup.wait_healthy(names, timeout=120)
         if missing:
+            self.sup.close()
             raise RuntimeError(f"services not healthy: {missing}; logs in {run_dir / 'logs'}")
+
+    # Latency tracing through source stamps (zenoh threads: just bookkeeping).
+    def _on_frame(self, sample) -> None:
+        from common.codec import _unpack
+
+        try:
+            stamp = int(_unpack(sample.payload.to_bytes())["header"]["stamp_ns"])
+        except Exception:
+            return
+        with self._lock:
+            self._frame_wall[stamp] = time.monotonic_ns()
+            if len(self._frame_wall) > 600:
+                for k in sorted(self._frame_wall)[:300]:
+                    del self._frame_wall[k]
+
+    def _on_command(self, sample) -> None:
+        from common.codec import _unpack
+
+        try:
+            head = _unpack(sample.payload.to_bytes())["header"]
+        except Exception:
+            return
+        src = head.get("source_stamp_ns")
+        if not src:
+            return
+        with self._lock:
+            if src in self._seen_sources:
+                return  # only the first command that used this frame counts
+            self._seen_sources.add(src)
+            self.latency_sim_ms.append((int(head["stamp_ns"]) - int(src)) * 1e-6)
+            wall = self._frame_wall.get(int(src))
+            if wall is not None:
+                self.latency_wall_ms.append((time.monotonic_ns() - wall) * 1e-6)
+
+    def episode(self, scenario: str, seed: int, obj: str | None, timeout_s: float) -> DemoResult:
+        self.episodes.drain()
         sim_cmd = service_command("sim", True, ["--scenario", scenario, "--seed", str(seed), "--episodes", "1"]
-                                  + (["--object", obj] if obj else []) + extra.get("sim", []))
-        sup.add("sim", sim_cmd, restart=False)
+                                  + (["--object", obj] if obj else []) + self.extra.get("sim", []))
+        self.sup.procs.pop("sim", None)
+        sim = self.sup.add("sim", sim_cmd, restart=False)
         t0 = time.monotonic()
         end: m.EpisodeEvent | None = None
         start: m.EpisodeEvent | None = None
-        while time.monotonic() - t0 < timeout_s:
-            for ev in episode.drain():
-                if ev.event == "start":
-                    start = ev
-                if ev.event == "end":
-                    end = ev
-            if end is not None:
-                break
-            sup.watch_once()
-            if not sup.procs["sim"].alive() and sup.procs["sim"].proc is not None and end is None:
-                code = sup.procs["sim"].proc.returncode
-                if code not in (0, None):
-                    raise RuntimeError(f"the sim exited with {code}; log: {sup.procs['sim'].log_path}")
-            for cmd in commands.drain():
-                if cmd.header.source_stamp_ns:
-                    latency.append((cmd.header.stamp_ns - cmd.header.source_stamp_ns) * 1e-6)
-            st = status.latest()
-            ck = clock.latest()
-            if not quiet:
-                t_sim = ck.header.stamp_ns * 1e-9 if ck else 0.0
-                line = (f"t={t_sim:5.1f}s rtf={ck.rtf if ck else 0:.2f} task={st.state if st else '-':<10} "
-                        f"attempts={st.attempts if st else 0} {st.reason if st else ''}")
-                print(f"\r\033[K{line[:150]}", end="", file=sys.stderr, flush=True)
-            time.sleep(0.2)
-        if not quiet:
-            print("", file=sys.stderr)
-        ck = clock.latest()
+        try:
+            while time.monotonic() - t0 < timeout_s:
+                for ev in self.episodes.drain():
+                    if ev.event == "start":
+                        start = ev
+                    if ev.event == "end":
+                        end = ev
+                if end is not None:
+                    break
+                self.sup.watch_once()
+                if not sim.alive() and end is None:
+                    time.sleep(0.3)  # the end event may still be in flight
+                    ends = [e for e in self.episodes.drain() if e.event == "end"]
+                    if ends:
+                        end = ends[-1]
+                        break
+                    raise RuntimeError(f"the sim exited with {sim.proc.returncode}; log: {sim.log_path}")
+                if not self.quiet:
+                    st, ck = self.status.latest(), self.clock.latest()
+                    line = (f"{scenario} seed {seed}: t={ck.header.stamp_ns * 1e-9 if ck else 0:5.1f}s "
+                            f"rtf={ck.rtf if ck else 0:.2f} task={st.state if st else '-':<10} "
+                            f"attempts={st.attempts if st else 0} {st.reason if st else ''}")
+                    print(f"\r\033[K{line[:150]}", end="", file=sys.stderr, flush=True)
+                time.sleep(0.2)
+        finally:
+            if not self.quiet:
+                print("", file=sys.stderr)
+            sim.stop()
+        ck = self.clock.latest()
+        rtf = ck.rtf if ck else 0.0
         if end is None:
+            st = self.status.latest()
             return DemoResult(scenario, obj or (start.object if start else ""), seed, False, ["timeout"], None,
-                              status.latest().attempts if status.latest() else 0, str(run_dir),
-                              ck.rtf if ck else 0.0, latency)
+                              st.attempts if st else 0, "", rtf)
         return DemoResult(end.scenario, end.object, end.seed, bool(end.success), list(end.flags),
-                          end.time_to_handover_s, end.attempts, str(run_dir), ck.rtf if ck else 0.0, latency)
-    finally:
-        sup.close()
+                          end.time_to_handover_s, end.attempts, "", rtf)
+
+    def close(self) -> None:
+        self.sup.close()
 
 
 def demo_main(argv: list[str] | None = None) -> int:
@@ -322,11 +373,17 @@ def demo_main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     with Bus.open(args.zenoh_config, args.cell) as bus:
+        stack = None
         try:
-            res = run_episode(bus, run_dir, args.scenario, args.seed, args.object, args.zenoh_config, args.timeout)
+            stack = Stack(bus, run_dir, args.zenoh_config, record=run_dir / "demo.mcap")
+            res = stack.episode(args.scenario, args.seed, args.object, args.timeout)
+            res.run_dir = str(run_dir)
         except (RuntimeError, KeyboardInterrupt) as exc:
             print(f"handover demo: {exc or 'interrupted'}", file=sys.stderr)
             return 1
+        finally:
+            if stack is not None:
+                stack.close()
     outcome = "SUCCESS" if res.success else "FAILURE"
     flags = f" flags={','.join(res.flags)}" if res.flags else ""
     t = f"{res.time_s:.2f} s" if res.time_s is not None else "-"
