@@ -12,11 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-try:  # the daemon skeleton is written by the lead; the cores and tools do not need it
-    from common.service import ServiceConfig as _Base
-except ImportError:  # pragma: no cover - only before common/service.py lands
-    class _Base(BaseModel):  # type: ignore[no-redef]
-        model_config = ConfigDict(extra="forbid")
+from common.service import ServiceConfig
 
 
 DEFAULT_MODEL = Path(__file__).with_name("models") / "hand_light.pt"
@@ -97,7 +93,7 @@ class SourceConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     camera: Literal["bus", "replay", "realsense", "k4a"] = "bus"
-    body: Literal["bus", "replay", "k4a", "none"] = "bus"
+    body: Literal["bus", "replay", "none"] = "bus"
     replay_path: Path | None = None
     replay_loop: bool = False
     camera_pose_file: Path | None = Field(default=None, description="camera pose in base (handover calibrate writes it)")
@@ -107,7 +103,8 @@ class SourceConfig(BaseModel):
     publish_camera: bool = Field(default=True, description="publish driver frames on camera/rgbd and camera/body")
 
 
-class PerceptionConfig(_Base):
+class PerceptionConfig(ServiceConfig):
+    rate_hz: float = Field(default=100.0, gt=0, description="loop polls for frames this often; output follows the camera")
     segmenter: Literal["auto", "net", "color", "depth"] = Field(
         default="auto", description="auto: the net when its checkpoint exists, else the depth fallback"
     )

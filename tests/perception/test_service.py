@@ -1,0 +1,71 @@
+"""The perception daemon as a real process: frames published over zenoh give clouds; bad frames
+are rejected and counted."""
+
+from __future__ import annotations
+
+import time
+
+import msgpack
+import numpy as np
+
+from common import codec
+from common import messages as m
+from services.perception import synthetic as syn
+from tests.support import wait_for
+
+
+def _frames(stamp_ns):
+    frame, body, _ = syn.frame_messages(syn.hand_scene(), 320, 180, stamp_ns=stamp_ns)
+    return frame, body
+
+
+def test_service_publishes_clouds_and_counts_rejected_frames(bus, start_service):
+    svc = start_service("services.perception.service", "--set", "segmenter=depth")
+    clouds = bus.subscribe("perception/clouds", m.HandObjectClouds, queue=16)
+    metrics = bus.subscribe("metrics/perception", m.ServiceMetrics, queue=1)
+    rgbd = bus.publisher("camera/rgbd", m.RgbdFrame)
+    body_pub = bus.publisher("camera/body", m.BodyFrame)
+    assert wait_for(lambda: metrics.latest() is not None, 20.0), svc.log()
+
+    stamps = []
+    for k in range(5):
+        stamp = time.time_ns()
+        frame, body = _frames(stamp)
+        # body tracking is late: the image goes first
+        rgbd.put(frame)
+        time.sleep(0.03)
+        body_pub.put(body)
+        stamps.append(stamp)
+        time.sleep(0.08)
+    got = []
+    wait_for(lambda: got.extend(clouds.drain()) or len(got) >= 5, 10.0)
+    assert len(got) >= 4, svc.log()
+    assert {c.header.source_stamp_ns for c in got} <= set(stamps)
+    c = got[-1]
+    assert c.header.frame_id == "base" and len(c.hand_points) > 50 and len(c.object_points) > 50
+    assert np.allclose(c.palm.position, (0.05, 0.02, 0.8), atol=1e-6)  # camera pose = identity here
+
+    # bad frames: zero focal length and NaN depth never decode; wrong sizes decode but are refused
+    frame, body = _frames(time.time_ns())
+    raw = codec._plain(frame)
+    raw["intrinsics"]["fx"] = 0.0
+    rgbd.put_bytes(msgpack.packb({"type": "RgbdFrame", "v": 1, **raw}, default=codec._default))
+    raw = codec._plain(frame)
+    raw["depth"] = np.full(frame.depth.shape, np.nan, dtype=np.float32)
+    rgbd.put_bytes(msgpack.packb({"type": "RgbdFrame", "v": 1, **raw}, default=codec._default))
+    wrong = frame.model_copy(update={"intrinsics": syn.intrinsics(640, 360)})
+    rgbd.put(wrong)
+    body_pub.put(body)
+    # a frame without a tracked hand
+    frame, body = _frames(time.time_ns())
+    rgbd.put(frame)
+    body_pub.put(body.model_copy(update={"tracked": False}))
+
+    def counted():
+        mm = metrics.latest()
+        return mm is not None and mm.decode_errors.get("camera/rgbd", 0) >= 2 and \
+            mm.counters.get("bad_frame", 0) >= 1 and mm.counters.get("no_palm", 0) >= 1 and mm
+    mm = wait_for(counted, 10.0)
+    assert mm, (metrics.latest(), svc.log())
+    assert mm.counters.get("published", 0) >= 4
+    assert svc.alive()
