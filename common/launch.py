@@ -378,6 +378,7 @@ def demo_main(argv: list[str] | None = None) -> int:
             stack = Stack(bus, run_dir, args.zenoh_config, record=run_dir / "demo.mcap")
             res = stack.episode(args.scenario, args.seed, args.object, args.timeout)
             res.run_dir = str(run_dir)
+            lat = stack.latency_sim_ms, stack.latency_wall_ms
         except (RuntimeError, KeyboardInterrupt) as exc:
             print(f"handover demo: {exc or 'interrupted'}", file=sys.stderr)
             return 1
@@ -389,6 +390,11 @@ def demo_main(argv: list[str] | None = None) -> int:
     t = f"{res.time_s:.2f} s" if res.time_s is not None else "-"
     print(f"{outcome}: {res.object} in {res.scenario} (seed {res.seed}): time to handover {t}, "
           f"attempts {res.attempts}{flags}, rtf {res.rtf:.2f}")
+    import numpy as np
+
+    if lat[0]:
+        wall = f", wall {np.median(lat[1]):.0f} ms" if lat[1] else ""
+        print(f"latency RGBD capture -> first command using it: p50 sim {np.median(lat[0]):.0f} ms{wall}")
     print(f"recording: {run_dir / 'demo.mcap'}")
     if not args.no_report:
         try:
