@@ -1,0 +1,36 @@
+"""The supervisor behind `handover up` and `handover demo`: health, restart of a dead process."""
+
+from __future__ import annotations
+
+import sys
+
+from common.launch import Supervisor
+from tests.support import wait_for
+
+DAEMON = """
+import sys
+from common.service import Service, run_service
+
+class Idle(Service):
+    name = "idle"
+
+sys.exit(run_service(Idle, sys.argv[1:]))
+"""
+
+
+def test_supervisor_waits_for_health_and_restarts_a_killed_service(bus, zenoh_config_file, tmp_path):
+    sup = Supervisor(bus, tmp_path, str(zenoh_config_file), quiet=True)
+    try:
+        proc = sup.add("idle", [sys.executable, "-c", DAEMON])
+        assert sup.wait_healthy(["idle"], timeout=30) == []
+        first_pid = proc.proc.pid
+        proc.proc.kill()
+        proc.proc.wait()
+        sup.watch_once()
+        assert proc.restarts == 1 and proc.proc.pid != first_pid
+        assert any("died" in e and "restarting" in e for e in sup.events)
+        assert sup.wait_healthy(["idle"], timeout=30) == []
+        assert wait_for(lambda: "idle" in sup.rates_line() and "Hz" in sup.rates_line(), 10)
+    finally:
+        sup.close()
+    assert not proc.alive()
