@@ -1,0 +1,314 @@
+"""Analytic grasp sampler and evaluator: model-free 6-DOF grasps from the object cloud alone.
+
+Where it sits: the baseline every learned number is compared against, and the fallback the
+service uses when no checkpoint is configured. `pipeline.py` calls `prepare_frame` once per
+cloud, then `sample` (new grasps) and `score` (the evaluator f of the refinement step) on it.
+
+Method (numpy + scipy's KD-tree; no training):
+- normals by PCA of each point's k nearest neighbours, oriented away from the cloud's centroid;
+- candidate contacts (centre c, closing axis a) of two kinds: antipodal pairs (p_i, p_j) whose
+  normals oppose each other inside a friction cone along the line between them (c = midpoint,
+  a = p_j - p_i), and tangent pinches (a random direction in the tangent plane at p_i, c = the
+  middle of the points' extent along it): a single camera rarely sees both faces a finger pair
+  touches on a box, but it sees the silhouette of the face it looks at;
+- for each contact, grasp frames with y = a (Franka's closing axis) and several approach
+  directions z around a, the first one as close as possible to the preferred approach: from
+  the robot's side and not from behind the human hand;
+- a grasp is rejected when the open gripper (fingers at the maximum opening, the palm) or the
+  approach corridor behind it meets object points, or comes within `hand_margin` of a hand
+  point; it is scored in (0, 1] from antipodality of the contacts, the number of points in the
+  closing region, centring of those points between and along the pads, the width fitting the
+  opening, and the approach preference.
+The gripper's shape (closing region, finger and palm volumes, opening) comes from
+`common/robot/gripper.py`; this module only decides where to put it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from common.robot import gripper as gr
+
+
+@dataclass(frozen=True)
+class AnalyticParams:
+    max_object_points: int = 1024
+    max_hand_points: int = 512
+    normal_k: int = 12
+    pair_samples: int = 96          # seed points for antipodal pairs per sampling call
+    tangent_samples: int = 64       # seed points for tangent pinches per sampling call
+    n_approach: int = 6             # approach directions tried around each closing axis
+    friction_cone_deg: float = 25.0
+    contact_depth: float = 0.0854   # hand-frame z at which the contact centre sits (pad middle)
+    hand_margin: float = 0.01       # clearance (m) kept from every hand point
+    approach_corridor: float = 0.10  # the straight approach from the standoff must be free too
+    object_collision_tolerance: int = 2  # stray points (sensor noise) tolerated in the gripper
+    min_points_in_region: int = 5
+    robot_origin: tuple[float, float, float] = (0.0, 0.0, 0.4)
+    prefer_robot_side: float = 1.0   # weight of "approach from the robot"
+    prefer_away_from_hand: float = 1.0  # weight of "not from behind the human hand"
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One cloud, prepared once: subsampled points, normals and the preferred approach."""
+
+    points: np.ndarray       # (N, 3) object points, base frame
+    normals: np.ndarray      # (N, 3) unit, outward
+    hand: np.ndarray         # (H, 3) hand points, base frame
+    centroid: np.ndarray     # (3,)
+    preferred_approach: np.ndarray  # (3,) unit vector the approach axis z should align with
+    tree: cKDTree
+
+
+def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    if len(points) <= n:
+        return points
+    return points[rng.choice(len(points), n, replace=False)]
+
+
+def estimate_normals(points: np.ndarray, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
+    """Unit normals by PCA of the k nearest neighbours (smallest-eigenvalue direction),
+    oriented away from the cloud's centroid (held objects are seen as one blob)."""
+    n = len(points)
+    if n < 3:
+        return np.tile([0.0, 0.0, 1.0], (n, 1))
+    tree = tree or cKDTree(points)
+    k = min(k, n)
+    _, idx = tree.query(points, k=k)
+    nb = points[idx]                                  # (N, k, 3)
+    d = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", d, d)
+    _, vecs = np.linalg.eigh(cov)                     # ascending eigenvalues
+    normals = vecs[:, :, 0]
+    out = points - points.mean(axis=0)
+    flip = np.einsum("ni,ni->n", normals, out) < 0
+    normals[flip] *= -1
+    return normals
+
+
+def preferred_approach(centroid: np.ndarray, hand: np.ndarray, palm_T: np.ndarray | None,
+                       params: AnalyticParams) -> np.ndarray:
+    """Unit approach direction (gripper travel direction): from the robot towards the object,
+    and from the object's free side towards the hand (so the gripper is not behind the hand)."""
+    v = params.prefer_robot_side * _unit(centroid - np.asarray(params.robot_origin))
+    hand_ref = palm_T[:3, 3] if palm_T is not None else (hand.mean(axis=0) if len(hand) else None)
+    if hand_ref is not None:
+        v = v + params.prefer_away_from_hand * _unit(hand_ref - centroid)
+    if np.linalg.norm(v) < 1e-9:
+        return _unit(centroid - np.asarray(params.robot_origin))
+    return _unit(v)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.maximum(n, 1e-12)
+
+
+def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np.ndarray | None,
+                  params: AnalyticParams, rng: np.random.Generator) -> Frame:
+    pts = _subsample(np.asarray(object_points, np.float64), params.max_object_points, rng)
+    hand = _subsample(np.asarray(hand_points, np.float64).reshape(-1, 3), params.max_hand_points, rng)
+    tree = cKDTree(pts)
+    normals = estimate_normals(pts, params.normal_k, tree)
+    c = pts.mean(axis=0)
+    return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), tree)
+
+
+# --- candidates --------------------------------------------------------------------------------
+
+
+def _antipodal_contacts(frame: Frame, rng: np.random.Generator, params: AnalyticParams):
+    pts, nrm = frame.points, frame.normals
+    n = len(pts)
+    seeds = rng.choice(n, min(params.pair_samples, n), replace=False)
+    ps, ns = pts[seeds], nrm[seeds]
+    # distances and direction cosines from seed s to partner n without an (S, N, 3) array
+    dist = np.sqrt(np.maximum(
+        (ps**2).sum(1)[:, None] + (pts**2).sum(1)[None, :] - 2 * ps @ pts.T, 0.0))
+    inv = 1.0 / np.maximum(dist, 1e-9)
+    cos_cone = np.cos(np.radians(params.friction_cone_deg))
+    # outward normals: the partner lies against the seed's normal, and its normal points along u
+    c_seed = -(ns @ pts.T - (ns * ps).sum(1)[:, None]) * inv
+    c_part = ((pts * nrm).sum(1)[None, :] - ps @ nrm.T) * inv
+    ok = (dist > 0.004) & (dist < gr.MAX_WIDTH - 0.005) & (c_seed > cos_cone) & (c_part > cos_cone)
+    quality = np.where(ok, c_seed + c_part, -np.inf)
+    best = np.argmax(quality, axis=1)
+    has = np.isfinite(quality[np.arange(len(seeds)), best])
+    i, j = seeds[has], best[has]
+    centres = 0.5 * (pts[i] + pts[j])
+    axes = _unit(pts[j] - pts[i])
+    return centres, axes, -nrm[i]
+
+
+def _tangent_contacts(frame: Frame, rng: np.random.Generator, params: AnalyticParams):
+    pts, nrm = frame.points, frame.normals
+    n = len(pts)
+    seeds = rng.choice(n, min(params.tangent_samples, n), replace=False)
+    nn = nrm[seeds]
+    # a random unit direction in each seed's tangent plane
+    r = rng.normal(size=(len(seeds), 3))
+    a = _unit(r - np.einsum("si,si->s", r, nn)[:, None] * nn)
+    b = np.cross(nn, a)
+    ps = pts[seeds]
+    # coordinates of every point along a, b, n of each seed (S, N), as plain matrix products
+    t = a @ pts.T - (a * ps).sum(1)[:, None]
+    tb = b @ pts.T - (b * ps).sum(1)[:, None]
+    tn = nn @ pts.T - (nn * ps).sum(1)[:, None]
+    slab = (np.abs(tb) < 0.01) & (np.abs(tn) < 0.03)
+    tmin = np.where(slab, t, np.inf).min(axis=1)
+    tmax = np.where(slab, t, -np.inf).max(axis=1)
+    width = tmax - tmin
+    ok = np.isfinite(width) & (width > 0.004) & (width < gr.MAX_WIDTH - 0.01)
+    centres = pts[seeds] + a * (0.5 * (tmin + tmax))[:, None]
+    # the contact line runs a little under the visible surface
+    centres = centres - 0.01 * nn
+    return centres[ok], a[ok], -nn[ok]
+
+
+def _frames_around(centres: np.ndarray, axes: np.ndarray, pref: np.ndarray, n_approach: int,
+                   contact_depth: np.ndarray) -> np.ndarray:
+    """Hand poses (C * n_approach, 4, 4): y = closing axis, z = approach directions around it,
+    the first one the preferred approach projected onto the plane normal to y."""
+    y = axes
+    z0 = pref[None, :] - np.einsum("ci,i->c", y, pref)[:, None] * y
+    degenerate = np.linalg.norm(z0, axis=1) < 1e-6
+    if degenerate.any():
+        alt = np.where(np.abs(y[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+        z0[degenerate] = (alt - np.einsum("ci,ci->c", y, alt)[:, None] * y)[degenerate]
+    z0 = _unit(z0)
+    x0 = np.cross(y, z0)
+    # preferred first, then alternating either side of it
+    steps = [0.0]
+    for k in range(1, n_approach):
+        steps.append(((k + 1) // 2) * (2 * np.pi / n_approach) * (1 if k % 2 else -1))
+    out = []
+    for th in steps:
+        z = np.cos(th) * z0 + np.sin(th) * x0
+        x = np.cross(y, z)
+        T = np.zeros((len(y), 4, 4))
+        T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = x, y, z
+        T[:, :3, 3] = centres - np.asarray(contact_depth).reshape(-1, 1) * z
+        T[:, 3, 3] = 1.0
+        out.append(T)
+    return np.stack(out, axis=1).reshape(-1, 4, 4)
+
+
+def candidate_poses(frame: Frame, rng: np.random.Generator, params: AnalyticParams) -> np.ndarray:
+    if len(frame.points) < params.min_points_in_region:
+        return np.zeros((0, 4, 4))
+    c1, a1, _ = _antipodal_contacts(frame, rng, params)
+    c2, a2, _ = _tangent_contacts(frame, rng, params)
+    centres, axes = np.concatenate([c1, c2]), np.concatenate([a1, a2])
+    if not len(centres):
+        return np.zeros((0, 4, 4))
+    # a little depth variety: the refinement only moves grasps by a few centimetres
+    depth = params.contact_depth + rng.uniform(-0.01, 0.01, size=len(centres))
+    return _frames_around(centres, axes, frame.preferred_approach, params.n_approach, depth)
+
+
+# --- evaluation ----------------------------------------------------------------------------------
+
+
+def _local(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """points (N, 3) in base -> (G, N, 3) float32 in each grasp's hand frame."""
+    R = poses[:, :3, :3].astype(np.float32)
+    t = poses[:, :3, 3].astype(np.float32)
+    # (P - t) R = P R - t R: one batched matmul over a shared point set
+    return np.matmul(points.astype(np.float32), R) - np.einsum("gj,gjk->gk", t, R)[:, None, :]
+
+
+def _in_box(local: np.ndarray, center: np.ndarray, half: np.ndarray) -> np.ndarray:
+    c = center.astype(np.float32)
+    h = half.astype(np.float32)
+    return ((np.abs(local[..., 0] - c[0]) <= h[0]) & (np.abs(local[..., 1] - c[1]) <= h[1])
+            & (np.abs(local[..., 2] - c[2]) <= h[2]))
+
+
+def closing_mask(local: np.ndarray, width: float = gr.MAX_WIDTH) -> np.ndarray:
+    """(G, N) points between the fingers (gripper.closing_region) for hand-frame points."""
+    box = gr.closing_region(width)
+    return _in_box(local, box.center, box.half_extents)
+
+
+def swept_gripper_mask(local: np.ndarray, width: float, margin: float, corridor: float) -> np.ndarray:
+    """(G, N) points in the palm or a finger (gripper.gripper_boxes grown by margin) at the grasp
+    pose or anywhere on the straight approach from `corridor` metres back along -z."""
+    hit = np.zeros(local.shape[:-1], bool)
+    for box in gr.gripper_boxes(width):
+        center = box.center - np.array([0.0, 0.0, corridor / 2])
+        half = box.half_extents + margin + np.array([0.0, 0.0, corridor / 2])
+        hit |= _in_box(local, center, half)
+    return hit
+
+
+def hand_collision(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> np.ndarray:
+    """(G,) True where the open gripper, or its straight approach from the standoff, comes within
+    hand_margin of a hand point."""
+    if not len(frame.hand) or not len(poses):
+        return np.zeros(len(poses), bool)
+    local = _local(poses, frame.hand)
+    return swept_gripper_mask(local, gr.MAX_WIDTH, params.hand_margin, params.approach_corridor).any(axis=1)
+
+
+def score(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.ndarray, np.ndarray]:
+    """f(g) in [0, 1] for each pose on this frame's object cloud (0 = collides or holds nothing),
+    and the width the gripper would close to. Hand collisions are not scored here
+    (`hand_collision` is the separate filter the paper applies after refinement)."""
+    G = len(poses)
+    if not G or not len(frame.points):
+        return np.zeros(G), np.zeros(G)
+    local = _local(poses, frame.points)
+    inside = closing_mask(local, gr.MAX_WIDTH)           # (G, N)
+    hits = swept_gripper_mask(local, gr.MAX_WIDTH, 0.0, params.approach_corridor)
+    hits &= ~inside
+    collide = hits.sum(axis=1) > params.object_collision_tolerance
+    n_in = inside.sum(axis=1)
+    y = local[..., 1]
+    ymin = np.where(inside, y, np.inf).min(axis=1)
+    ymax = np.where(inside, y, -np.inf).max(axis=1)
+    width = np.where(n_in > 0, ymax - ymin, 0.0)
+    cnt = np.maximum(n_in, 1)
+    xc = np.where(inside, local[..., 0], 0.0).sum(axis=1) / cnt
+    zc = np.where(inside, local[..., 2], 0.0).sum(axis=1) / cnt
+    yc = np.where(n_in > 0, 0.5 * (np.where(n_in > 0, ymin, 0) + np.where(n_in > 0, ymax, 0)), 0.0)
+    # antipodality: |n . y| of the points at either end of the pinched extent
+    ny = np.abs(frame.normals @ poses[:, :3, 1].T).T                 # (G, N)
+    near_lo = inside & (y < ymin[:, None] + 0.004)
+    near_hi = inside & (y > ymax[:, None] - 0.004)
+    a_lo = np.where(near_lo, ny, 0).sum(1) / np.maximum(near_lo.sum(1), 1)
+    a_hi = np.where(near_hi, ny, 0).sum(1) / np.maximum(near_hi.sum(1), 1)
+    antipodal = 0.5 * (a_lo + a_hi)
+    fill = 1.0 - np.exp(-n_in / 15.0)
+    centring = (np.exp(-((yc / 0.012) ** 2)) * np.exp(-((xc / 0.006) ** 2))
+                * np.exp(-(((zc - params.contact_depth) / 0.015) ** 2)))
+    pref = 0.5 + 0.25 * (1.0 + poses[:, :3, 2] @ frame.preferred_approach)
+    s = (0.2 + 0.8 * antipodal) * fill * centring * pref
+    ok = (~collide) & (n_in >= params.min_points_in_region) & (width < gr.MAX_WIDTH - 0.004)
+    return np.where(ok, s, 0.0), np.clip(width, 0.0, gr.MAX_WIDTH)
+
+
+def sample(frame: Frame, n: int, rng: np.random.Generator, params: AnalyticParams,
+           rounds: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Up to n hand-free grasps with positive score, best first."""
+    keep_p, keep_s, keep_w = [], [], []
+    total = 0
+    for _ in range(rounds):
+        cand = candidate_poses(frame, rng, params)
+        if not len(cand):
+            break
+        s, w = score(frame, cand, params)
+        good = s > 0
+        good[good] &= ~hand_collision(frame, cand[good], params)
+        keep_p.append(cand[good]); keep_s.append(s[good]); keep_w.append(w[good])
+        total += int(good.sum())
+        if total >= n:
+            break
+    if not total:
+        return np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0)
+    p, s, w = np.concatenate(keep_p), np.concatenate(keep_s), np.concatenate(keep_w)
+    order = np.argsort(-s)[:n]
+    return p[order], s[order], w[order]

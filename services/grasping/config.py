@@ -1,0 +1,41 @@
+"""Configuration of the grasping service (`handover-grasping --config grasping.toml --set k=v`).
+
+Defaults work out of the box: the analytic sampler and evaluator (see bench/grasping.py for why
+the default is what it is), 200 grasps refined per frame, the best 100 published.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from common.service import ServiceConfig
+
+
+class GraspingConfig(ServiceConfig):
+    rate_hz: float = Field(default=60.0, gt=0, description="loop rate; a step only works when a new cloud came in")
+    sampler: Literal["analytic", "graspnet"] = Field(
+        default="analytic", description="where new grasps come from: analytic antipodal sampler or the GraspNet VAE")
+    evaluator: Literal["analytic", "graspnet", "graspnet_full"] = Field(
+        default="analytic",
+        description="f(g) of the refinement: analytic, graspnet (cloud encoded once per frame + small head), "
+                    "graspnet_full (the paper's PointNet++ pass per grasp)")
+    checkpoint: str | None = Field(default=None, description="GraspNet checkpoint; None = the shipped one")
+    device: str = Field(default="auto", description="torch device for GraspNet: auto | cpu | cuda[:N]")
+    torch_threads: int = Field(default=1, ge=1, description="CPU threads torch may use")
+    n_grasps: int = Field(default=200, ge=1, le=2000, description="grasps kept and refined per frame")
+    publish_best: int = Field(default=100, ge=1, le=2000, description="grasps published, best first")
+    perturb_m: float = Field(default=0.02, ge=0, description="half-range of the uniform translation perturbation")
+    min_score: float = Field(default=0.05, ge=0, le=1, description="grasps scoring below this on a new cloud are dropped")
+    resample_below: int = Field(default=100, ge=0, description="resample from the sampler when fewer grasps survive")
+    hand_margin: float = Field(default=0.01, ge=0, description="clearance (m) of the gripper from hand points")
+    follow_palm: bool = Field(default=True, description="carry the kept set with the palm's motion before refining")
+    follow_palm_deadband_m: float = Field(default=0.004, ge=0, description="palm moves below this are tracker noise")
+    follow_palm_deadband_deg: float = Field(default=3.0, ge=0, description="palm turns below this are tracker noise")
+    max_object_points: int = Field(default=1024, ge=16, description="object points used (random subset)")
+    min_object_points: int = Field(default=30, ge=1, description="fewer object points: cloud rejected")
+    max_extent_m: float = Field(default=0.6, gt=0, description="object clouds wider than this are rejected")
+    max_range_m: float = Field(default=3.0, gt=0, description="clouds farther than this from the base are rejected")
+    deadline_s: float = Field(default=0.3, gt=0, description="clouds older than this are stale and skipped")
+    seed: int = Field(default=0, description="random seed of sampling and perturbation")

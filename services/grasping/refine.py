@@ -1,0 +1,143 @@
+"""Temporal grasp refinement: the paper's Metropolis-Hastings step over consecutive frames (eq. 1).
+
+Where it sits: `services/grasping/pipeline.py` calls `refine_step` once per object cloud with the
+grasp set kept from the previous frame; the service publishes the result. Pure numpy: the
+evaluator, the hand-collision test and the sampler come in as callables, so the same step runs
+with the analytic evaluator, 6-DOF GraspNet's evaluator or a test's stub.
+
+One step, for every grasp g of the last set:
+  1. g' = g + dT, dT uniform in [-perturb_m, perturb_m]^3 (base frame), rotation unchanged;
+  2. f(g) and f(g') on the NEW cloud; keep g' with probability min(f(g') / f(g), 1)
+     (f(g) floored at `eps`, as the original 6-DOF GraspNet code does), else keep g;
+  3. drop grasps that collide with the hand cloud (paper) and grasps whose score on the new cloud
+     fell below `min_score` (they no longer grasp anything: the object moved away from them);
+  4. when fewer than `resample_below` survive, top the set up to `n_grasps` from the sampler
+     (fast hand motion), giving the new grasps fresh ids.
+Ids are stable: a grasp keeps its id through accepted perturbations for as long as it survives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+# score(poses (N,4,4)) -> (scores (N,), widths (N,)) on the current frame's clouds
+ScoreFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+# hand_collision(poses (N,4,4)) -> (N,) bool, True where the gripper touches the hand cloud
+HandFn = Callable[[np.ndarray], np.ndarray]
+# sample(n, rng) -> (poses (M,4,4), scores (M,), widths (M,)), M <= n, already hand-free
+SampleFn = Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class GraspState:
+    """A grasp set: hand-frame poses in base, evaluator scores, opening widths, stable ids."""
+
+    poses: np.ndarray
+    scores: np.ndarray
+    widths: np.ndarray
+    ids: np.ndarray
+
+    @staticmethod
+    def empty() -> "GraspState":
+        return GraspState(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def take(self, idx: np.ndarray) -> "GraspState":
+        return GraspState(self.poses[idx], self.scores[idx], self.widths[idx], self.ids[idx])
+
+    def concat(self, other: "GraspState") -> "GraspState":
+        return GraspState(
+            np.concatenate([self.poses, other.poses]), np.concatenate([self.scores, other.scores]),
+            np.concatenate([self.widths, other.widths]), np.concatenate([self.ids, other.ids]),
+        )
+
+    def sorted(self) -> "GraspState":
+        """Best first; equal scores keep the older (smaller) id first, so ties do not flicker."""
+        return self.take(np.lexsort((self.ids, -self.scores)))
+
+    def transformed(self, T: np.ndarray) -> "GraspState":
+        """The set moved rigidly by T (4x4, applied on the left: poses in the same frame)."""
+        return replace(self, poses=np.einsum("ij,njk->nik", T, self.poses))
+
+
+@dataclass(frozen=True)
+class RefineParams:
+    n_grasps: int = 200
+    perturb_m: float = 0.02
+    min_score: float = 0.05
+    resample_below: int = 100
+    eps: float = 1e-4
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    state: GraspState
+    next_id: int
+    accepted: int
+    dropped_hand: int
+    dropped_low: int
+    resampled: int
+
+
+def mh_accept(f_old: np.ndarray, f_new: np.ndarray, u: np.ndarray, eps: float = 1e-4) -> np.ndarray:
+    """Eq. 1: accept g' when u <= min(f(g') / f(g), 1), u ~ U[0, 1); f(g) floored at eps.
+
+    A better (or equal) grasp is always accepted, a worse one with probability f(g') / f(g).
+    """
+    ratio = np.asarray(f_new, np.float64) / np.maximum(np.asarray(f_old, np.float64), eps)
+    return np.asarray(u) <= np.minimum(ratio, 1.0)
+
+
+def perturb(poses: np.ndarray, rng: np.random.Generator, perturb_m: float) -> np.ndarray:
+    """Translation uniform in [-perturb_m, perturb_m] per axis of the base frame; rotation kept."""
+    out = poses.copy()
+    out[:, :3, 3] += rng.uniform(-perturb_m, perturb_m, size=(len(poses), 3))
+    return out
+
+
+def refine_step(
+    state: GraspState,
+    score: ScoreFn,
+    hand_collision: HandFn,
+    sample: SampleFn,
+    rng: np.random.Generator,
+    params: RefineParams,
+    next_id: int,
+) -> RefineResult:
+    """One Metropolis-Hastings step of the whole set on a new frame (see the module docstring)."""
+    accepted = 0
+    if len(state):
+        cand = perturb(state.poses, rng, params.perturb_m)
+        # One evaluator call for old and new grasps: learned evaluators batch them together.
+        s, w = score(np.concatenate([state.poses, cand]))
+        n = len(state)
+        f_old, f_new, w_old, w_new = s[:n], s[n:], w[:n], w[n:]
+        acc = mh_accept(f_old, f_new, rng.random(n), params.eps)
+        accepted = int(acc.sum())
+        state = GraspState(
+            np.where(acc[:, None, None], cand, state.poses),
+            np.where(acc, f_new, f_old),
+            np.where(acc, w_new, w_old),
+            state.ids.copy(),
+        )
+    dropped_hand = dropped_low = 0
+    if len(state):
+        hit = np.asarray(hand_collision(state.poses), bool)
+        low = ~hit & (state.scores < params.min_score)
+        dropped_hand, dropped_low = int(hit.sum()), int(low.sum())
+        state = state.take(~(hit | low))
+    resampled = 0
+    if len(state) < params.resample_below:
+        p, s, w = sample(params.n_grasps - len(state), rng)
+        if len(p):
+            ids = np.arange(next_id, next_id + len(p), dtype=np.int64)
+            next_id += len(p)
+            state = state.concat(GraspState(np.asarray(p, np.float64), np.asarray(s, np.float64),
+                                            np.asarray(w, np.float64), ids))
+            resampled = len(p)
+    return RefineResult(state.sorted(), next_id, accepted, dropped_hand, dropped_low, resampled)

@@ -1,0 +1,130 @@
+"""Analytic sampler/evaluator: frame conventions, agreement with common/robot/gripper.py, the
+hand filter, and the approach preference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.robot import gripper as gr
+from services.grasping import analytic
+from tests.grasping.clouds import blob, box_cloud, cylinder_cloud
+
+VIEW = np.array([1.0, 0.0, -0.3])  # camera beside the robot, looking at the handover zone
+OBJ = np.array([0.6, 0.0, 0.4])
+P = analytic.AnalyticParams()
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
+
+
+@pytest.fixture
+def bottle(rng):
+    obj = cylinder_cloud(OBJ, 0.03, 0.16, 900, VIEW, rng)
+    hand = blob(OBJ + [0.05, 0.0, -0.09], [0.012, 0.02, 0.015], 300, rng)
+    palm = np.eye(4)
+    palm[:3, 3] = OBJ + [0.06, 0.0, -0.09]
+    return obj, hand, palm
+
+
+def test_normals_by_pca_are_unit_and_outward(rng):
+    pts = rng.normal(size=(500, 3))
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    n = analytic.estimate_normals(pts, k=12)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    assert np.median(np.einsum("ij,ij->i", n, pts)) > 0.98
+
+
+def test_grasp_frames_follow_the_convention(bottle, rng):
+    obj, hand, palm = bottle
+    frame = analytic.prepare_frame(obj, hand, palm, P, rng)
+    poses, scores, widths = analytic.sample(frame, 100, rng, P)
+    assert len(poses) >= 20
+    R = poses[:, :3, :3]
+    assert np.allclose(np.einsum("nji,njk->nik", R, R), np.eye(3), atol=1e-9)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    assert np.all(np.diff(scores) <= 0) and np.all(scores > 0)
+    # object points sit between the fingers (gripper.py's closing region), the closing width
+    # along y fits the opening, and the tcp is inside the bottle's neighbourhood
+    inside = gr.points_in_closing_region(poses, frame.points)
+    assert np.all(inside.sum(axis=1) >= P.min_points_in_region)
+    for k in range(len(poses)):
+        y = (frame.points[inside[k]] - poses[k, :3, 3]) @ poses[k, :3, 1]
+        assert y.max() - y.min() <= gr.MAX_WIDTH
+    assert np.all(widths <= gr.MAX_WIDTH)
+    tcp = gr.grasp_to_tcp(poses)[:, :3, 3]
+    assert np.all(np.linalg.norm(tcp[:, :2] - OBJ[:2], axis=1) < 0.06)
+    # the open gripper meets at most a few stray object points (sensor noise is tolerated)
+    for k in range(len(poses)):
+        local = (frame.points[~inside[k]] - poses[k, :3, 3]) @ poses[k, :3, :3]
+        in_any = np.zeros(len(local), bool)
+        for box in gr.gripper_boxes():
+            in_any |= np.all(np.abs(local - box.center) <= box.half_extents, axis=1)
+        assert in_any.sum() <= P.object_collision_tolerance
+    # the closing axis of a side grasp of an upright bottle is horizontal
+    assert np.median(np.abs(poses[:, 2, 1])) < 0.5
+
+
+def test_closing_mask_agrees_with_gripper_module(bottle, rng):
+    obj, hand, palm = bottle
+    frame = analytic.prepare_frame(obj, hand, palm, P, rng)
+    poses = analytic.candidate_poses(frame, rng, P)[:50]
+    local = analytic._local(poses, frame.points)
+    assert np.array_equal(analytic.closing_mask(local), gr.points_in_closing_region(poses, frame.points))
+    ours = analytic.swept_gripper_mask(local, gr.MAX_WIDTH, 0.01, 0.0).any(axis=1)
+    assert np.array_equal(ours, gr.gripper_collision(poses, frame.points, margin=0.01))
+
+
+def test_hand_filter_rejects_a_grasp_through_the_hand_and_keeps_one_clear(rng):
+    hand = blob([0.6, 0.0, 0.4], 0.01, 200, rng)
+    obj = box_cloud([0.6, 0.0, 0.5], [0.02, 0.02, 0.02], 200, VIEW, rng)
+    frame = analytic.prepare_frame(obj, hand, None, P, rng)
+    down = np.eye(4)
+    down[:3, :3] = np.diag([-1.0, 1.0, -1.0])  # approach -z (from above), fingers along y
+    through = down.copy()
+    through[:3, 3] = [0.6, 0.0, 0.4 + 0.0854]  # the hand blob sits between the fingers
+    clear = down.copy()
+    clear[:3, 3] = [0.6, 0.0, 0.5 + 0.0854]    # on the object, 10 cm above the hand
+    clear_but_margin = down.copy()
+    # fingertips 2.5 cm above the blob's top: clear, but inside a 5 cm margin
+    clear_but_margin[:3, 3] = [0.6, 0.0, 0.4 + 0.03 + 0.025 + gr.FINGER_BASE_Z + gr.FINGER_LENGTH]
+    poses = np.stack([through, clear, clear_but_margin])
+    assert analytic.hand_collision(frame, poses, P).tolist() == [True, False, False]
+    wide = analytic.AnalyticParams(hand_margin=0.05)
+    assert analytic.hand_collision(frame, poses, wide).tolist() == [True, False, True]
+    # the approach corridor: a grasp whose straight approach passes through the hand
+    behind = np.eye(4)
+    behind[:3, 3] = [0.6, 0.0, 0.45]  # approaching +z from below: the hand is on the way in
+    assert analytic.hand_collision(frame, behind[None], P)[0]
+    assert not analytic.hand_collision(frame, behind[None], analytic.AnalyticParams(approach_corridor=0.0))[0]
+
+
+def test_score_prefers_centred_grasps(rng):
+    obj = box_cloud(OBJ, [0.02, 0.02, 0.06], 400, VIEW, rng)
+    frame = analytic.prepare_frame(obj, np.zeros((0, 3)), None, P, rng)
+    g = np.eye(4)
+    g[:3, :3] = np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0]]).T  # x=ey? built below explicitly
+    z = np.array([1.0, 0.0, 0.0])
+    y = np.array([0.0, 1.0, 0.0])
+    g[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+    g[:3, 3] = OBJ - 0.0854 * z
+    off = g.copy()
+    off[:3, 3] += 0.012 * g[:3, 0]
+    s, w = analytic.score(frame, np.stack([g, off]), P)
+    assert s[0] > 0 and s[0] > s[1]
+    assert w[0] == pytest.approx(0.04, abs=0.004)
+
+
+def test_sampler_prefers_approaching_from_the_robot_side(bottle, rng):
+    obj, hand, palm = bottle
+    frame = analytic.prepare_frame(obj, hand, palm, P, rng)
+    poses, scores, _ = analytic.sample(frame, 50, rng, P)
+    to_obj = (OBJ - np.asarray(P.robot_origin))
+    to_obj /= np.linalg.norm(to_obj)
+    approach = poses[:10, :3, 2]
+    assert np.mean(approach @ to_obj) > 0.3
+    # and never from behind the hand: the gripper sits on the object's side away from the palm
+    gripper_pos = poses[:10, :3, 3]
+    assert np.all(np.linalg.norm(gripper_pos - palm[:3, 3], axis=1) > 0.05)

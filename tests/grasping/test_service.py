@@ -1,0 +1,84 @@
+"""The handover-grasping daemon as a real process: clouds in, grasps out; bad clouds counted."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from common import codec
+from common import messages as m
+from common.geometry import matrix_to_pose
+from tests.grasping.clouds import blob, cylinder_cloud
+from tests.support import wait_for
+
+VIEW = np.array([1.0, 0.0, -0.3])
+OBJ = np.array([0.6, 0.0, 0.4])
+
+
+def _clouds(rng, stamp_ns: int, source_ns: int, obj=None) -> m.HandObjectClouds:
+    if obj is None:
+        obj = cylinder_cloud(OBJ, 0.03, 0.16, 900, VIEW, rng)
+    hand = blob(OBJ + [0.05, 0.0, -0.09], [0.012, 0.02, 0.015], 300, rng)
+    palm = np.eye(4)
+    palm[:3, 3] = OBJ + [0.06, 0.0, -0.09]
+    return m.HandObjectClouds(header=m.Header(stamp_ns=stamp_ns, source_stamp_ns=source_ns),
+                              hand_points=hand, object_points=obj, palm=matrix_to_pose(palm))
+
+
+def test_service_publishes_grasps_and_counts_bad_clouds(bus, start_service):
+    rng = np.random.default_rng(0)
+    grasps = bus.subscribe("grasping/grasps", m.GraspSet, queue=50)
+    metrics = bus.subscribe("metrics/grasping", m.ServiceMetrics)
+    pub = bus.publisher("perception/clouds", m.HandObjectClouds)
+    svc = start_service("services.grasping.service", "--set", "publish_best=50")
+    assert wait_for(lambda: "grasping" in bus.live_services(0.5), timeout=30), svc.log()
+
+    sources = []
+    for k in range(5):
+        now = time.time_ns()
+        sources.append(now - 1000 * k - 7)
+        pub.put(_clouds(rng, now, sources[-1]))
+        time.sleep(0.15)
+    got = wait_for(lambda: grasps.drain() or None, timeout=10)
+    assert got, svc.log()
+    time.sleep(0.3)
+    got += grasps.drain()
+    assert {g.header.source_stamp_ns for g in got} <= set(sources)
+    last = got[-1]
+    assert 0 < len(last.poses) <= 50
+    assert np.all(np.diff(last.scores) <= 0)
+    assert len(set(last.ids.tolist())) == len(last.ids)
+    R = last.poses[:, :3, :3]
+    assert np.allclose(np.einsum("nji,njk->nik", R, R), np.eye(3), atol=1e-6)
+    # ids carry over between frames
+    assert len(set(got[-1].ids.tolist()) & set(got[-2].ids.tolist())) > 0
+
+    # bad clouds: empty, huge (1 m wide), NaN (built without validation: the bus must catch it)
+    now = time.time_ns()
+    pub.put(_clouds(rng, now, now, obj=np.zeros((0, 3), np.float32)))
+    time.sleep(0.1)
+    huge = rng.uniform(-0.5, 0.5, (500, 3)).astype(np.float32) + OBJ.astype(np.float32)
+    pub.put(_clouds(rng, time.time_ns(), now, obj=huge))
+    time.sleep(0.1)
+    good = _clouds(rng, time.time_ns(), now)
+    nan_obj = good.object_points.copy()
+    nan_obj[10] = np.nan
+    bad = m.HandObjectClouds.model_construct(header=good.header, hand_points=good.hand_points,
+                                             object_points=nan_obj, palm=good.palm)
+    pub.put_bytes(codec.encode(bad))
+
+    def counted():
+        msg = metrics.latest()
+        if msg is None:
+            return None
+        c = msg.counters
+        ok = (c.get("rejected_empty", 0) >= 1 and c.get("rejected_huge", 0) >= 1
+              and msg.decode_errors.get("perception/clouds", 0) >= 1 and c.get("published", 0) >= 1)
+        return msg if ok else None
+
+    msg = wait_for(counted, timeout=8)
+    assert msg is not None, (metrics.latest(), svc.log())
+    assert msg.counters["rejected"] >= 2
+    assert svc.alive()
+    assert svc.stop() == 0
