@@ -1,0 +1,95 @@
+"""Configuration of the planner service (`handover-planner`): one pydantic model, TOML-readable.
+
+Every weight, clearance, rate and threshold of the task model and the grasp selection lives here;
+`task_params()`, `weights()` and `check_params()` hand the pure cores their plain dataclasses.
+Defaults are the paper's where it gives a value (weights, 10 cm standoff, 5 cm push, ~10 Hz),
+DESIGN.md's for deadlines, and ours elsewhere (said so in each description).
+
+    handover-planner --set selection.w_home=3 --set checks.ik_mode=paper --sim-time
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.service import ServiceConfig
+from services.planner.select import CheckParams, SelectionWeights
+from services.planner.task import TaskParams
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SelectionConfig(_Section):
+    w_s: float = Field(1.0, ge=0, description="weight of the score-below-s_min penalty (paper: 1)")
+    w_q: float = Field(0.1, ge=0, description="orientation weight inside d(x1, x2) (paper: 0.1)")
+    w_home: float = Field(5.0, ge=0, description="bias toward the home pose (paper: 5)")
+    w_prev: float = Field(5.0, ge=0, description="bias toward the previous choice (paper: 5)")
+    s_min: float = Field(0.5, ge=0, le=1, description="minimum acceptable grasp score (ours)")
+    standoff_m: float = Field(0.10, gt=0, le=0.3, description="standoff distance back along the grasp z (paper: 10 cm)")
+    push_m: float = Field(0.05, ge=0, le=0.1, description="push into the object along z before closing (paper: 5 cm)")
+    flip: bool = Field(True, description="also try every grasp turned 180 degrees about its z")
+
+
+class ChecksConfig(_Section):
+    standoff_clearance_m: float = Field(0.05, ge=0, description="arm-to-hand clearance at the standoff and on the joint path")
+    line_clearance_m: float = Field(0.015, ge=0, description="arm-to-hand clearance on the grasp line")
+    line_step_m: float = Field(0.015, gt=0, description="spacing of the IK'd points on the grasp line")
+    ik_mode: Literal["batched", "paper"] = Field("batched", description="batched: one IK call for all candidates; paper: one at a time with a time limit (Trac-IK style)")
+    paper_ik_time_s: float = Field(0.005, gt=0, description="time limit of one IK in paper mode (Trac-IK's default 5 ms)")
+    path_step_rad: float = Field(0.05, gt=0, description="joint step of the straight-line path check")
+    rrt_time_s: float = Field(0.05, gt=0, description="RRT-Connect time limit when the straight line is blocked")
+    max_rrt_per_tick: int = Field(1, ge=0, description="RRT-Connect calls allowed per tick")
+    max_checked: int = Field(64, ge=1, description="candidates checked per tick (after IK) before giving up")
+    ik_pos_tol_m: float = Field(1e-3, gt=0, description="IK position tolerance (planning needs mm, not microns)")
+    ik_rot_tol_rad: float = Field(1e-2, gt=0, description="IK rotation tolerance")
+    ik_iters: int = Field(40, ge=1, description="damped-least-squares iterations per IK round")
+    ik_restarts: int = Field(1, ge=0, description="IK rounds from perturbed seeds for the failures")
+    ik_chunk: int = Field(64, ge=0, description="candidates per batched IK call, cheapest first; the next batch only if none passed (0 = all in one call)")
+    use_table: bool = Field(True, description="reject configurations whose spheres touch the table")
+
+
+class TaskConfig(_Section):
+    still_speed_mps: float = Field(0.02, gt=0, description="palm slower than this counts as still")
+    still_time_s: float = Field(0.5, ge=0, description="for this long before the approach starts")
+    still_window_s: float = Field(0.2, gt=0, description="window over which the palm speed is measured")
+    hand_lost_s: float = Field(0.5, ge=0, description="hand unseen this long: the task goes back to waiting")
+    at_standoff_pos_m: float = Field(0.02, gt=0, description="standoff reached within this distance ...")
+    at_standoff_rot_rad: float = Field(0.15, gt=0, description="... and this angle: start the grasp")
+    retreat_tol_m: float = Field(0.03, gt=0, description="back at the retreat pose within this distance")
+    drop_tol_m: float = Field(0.05, gt=0, description="tcp within this distance of the drop pose counts as there")
+    home_tol_rad: float = Field(0.05, gt=0)
+    drop_dwell_s: float = Field(0.5, ge=0, description="hold at the drop pose this long before releasing")
+    release_at_drop: bool = Field(True, description="open the gripper at the drop pose (False: carry and hold)")
+    grasp_timeout_s: float = Field(6.0, gt=0, description="a grasp not done after this counts as failed")
+    recover_timeout_s: float = Field(4.0, gt=0)
+    empty_width_m: float = Field(0.002, ge=0, description="closed this far with no grasp flag: closed on nothing")
+    open_width_m: float = Field(0.07, gt=0, le=0.08, description="opened at least this far counts as open")
+
+
+class PlannerConfig(ServiceConfig):
+    rate_hz: float = Field(15.0, gt=0, description="planner loop and command rate (paper: about 10 Hz)")
+    vision_deadline_s: float = Field(0.3, gt=0, description="clouds and grasps older than this are stale (DESIGN)")
+    robot_deadline_s: float = Field(0.02, gt=0, description="robot state older than this is stale (DESIGN)")
+    command_deadline_s: float = Field(0.2, gt=0, description="deadline_ns = now + this on every command (DESIGN)")
+    future_tolerance_s: float = Field(0.005, ge=0, description="inputs stamped further in the future are refused (DESIGN)")
+    min_hand_points: int = Field(20, ge=1, description="fewer hand points than this: no hand")
+    max_obstacle_points: int = Field(500, ge=1, description="hand points sent to control as obstacles (downsampled)")
+    max_check_points: int = Field(400, ge=1, description="hand points used in the collision checks (downsampled)")
+    track_distance_m: float = Field(0.25, gt=0, description="distance of the clear tracking pose from the object")
+    drop_position: tuple[float, float, float] | None = Field(None, description="drop position of the tcp in base; None = the tcp at home (control's home mode)")
+    selection: SelectionConfig = Field(default_factory=SelectionConfig)
+    checks: ChecksConfig = Field(default_factory=ChecksConfig)
+    task: TaskConfig = Field(default_factory=TaskConfig)
+
+    def weights(self) -> SelectionWeights:
+        return SelectionWeights(**self.selection.model_dump())
+
+    def check_params(self) -> CheckParams:
+        return CheckParams(**self.checks.model_dump())
+
+    def task_params(self) -> TaskParams:
+        return TaskParams(**self.task.model_dump())

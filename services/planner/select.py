@@ -1,0 +1,541 @@
+"""Grasp selection for reactive handovers: flip, standoff, cost, then IK and collision checks.
+
+Where it sits: every planner tick, the service hands the latest grasp set (hand-frame poses in
+base, GraspNet scores, stable ids), the previous choice and the home pose to `select_grasp`; the
+`Selection` it returns names the grasp the robot approaches (its standoff, its pushed-in grasp
+pose, the IK solution and the checked paths). Pure: numpy and common/robot, no bus.
+
+The paper ("Grasp Selection for Reactive Handovers"), and what this implementation chose where
+the printed text cannot be taken literally:
+
+- Every grasp is also tried turned 180 degrees about its own z (the Panda's two fingers are
+  symmetric), doubling the candidates (`common.robot.gripper.flip_about_z`).
+- The standoff ("approach") pose is ``standoff_m`` = 10 cm back along the grasp's z; the robot
+  tracks it while following the hand. The grasp the robot finally drives to is pushed
+  ``push_m`` = 5 cm forward along z ("to ensure a firm grasp").
+- Cost over the standoffs, lower is better::
+
+      C = w_s * max(s_min - s, 0) + w_prev * d(x_appr, x_prev) + w_home * d(x_appr, x_home)
+      d(x1, x2) = ||p1 - p2||^2 + w_q * (1 - |<q1, q2>|)
+
+  The paper prints ``w_s * min(s - s_min, 0)``, which is negative below s_min and so would make
+  poor grasps *cheaper*; the stated intent (s_min is "the minimum acceptable grasp score") is a
+  penalty growing as the score falls below s_min, which is ``-w_s * min(s - s_min, 0)`` as
+  written above; scores above s_min are not told apart (as printed). The quaternion term takes
+  ``|<q1, q2>|`` because q and -q are one rotation (`common.geometry.pose_distance`). With no
+  previous choice the w_prev term is 0. Weights as the paper: w_s = 1, w_q = 0.1, w_home = 5,
+  w_prev = 5; s_min = 0.5 is ours (the paper gives no value).
+- Then, in cost order, the first candidate that passes every check is chosen:
+  1. IK of the standoff (hand frame). ``ik_mode="batched"``: one `solve_ik` call for all
+     candidates at once, seeded from the current configuration, and for grasps seen before from
+     their last solution (the paper named IK, done one grasp at a time with Trac-IK, its
+     bottleneck). ``ik_mode="paper"``: one `solve_ik_one` per candidate in cost order with a
+     per-call time limit, as Trac-IK was used — kept for the paper-profile baseline.
+  2. The standoff configuration keeps ``standoff_clearance_m`` (5 cm) from every hand point
+     (arm and hand collision spheres), and the gripper at the grasp pose does not touch the
+     hand points (`gripper_collision`).
+  3. A collision-free joint path from the current configuration to the standoff, with the
+     standoff clearance along it: the straight line first, RRT-Connect only when the line is
+     blocked (at most ``max_rrt_per_tick`` per tick, each with ``rrt_time_s``).
+  4. A collision-free Cartesian line from the standoff to the pushed grasp, IK'd at
+     ``line_step_m`` spacing, keeping the smaller ``line_clearance_m`` (1.5 cm) from the hand.
+- A candidate failing a check is skipped and counted in ``Selection.rejected`` by reason.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+
+from common.geometry import pose_distance, rotation_angle
+
+IKMode = Literal["batched", "paper"]
+
+
+@dataclass(frozen=True)
+class SelectionWeights:
+    w_s: float = 1.0
+    w_q: float = 0.1
+    w_home: float = 5.0
+    w_prev: float = 5.0
+    s_min: float = 0.5
+    standoff_m: float = 0.10
+    push_m: float = 0.05
+    flip: bool = True
+
+
+def translate_z(T: np.ndarray, dz: float) -> np.ndarray:
+    """Poses (..., 4, 4) moved dz along their own z axis."""
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[..., :3, 3] += dz * out[..., :3, 2]
+    return out
+
+
+def _flip_about_z(T: np.ndarray) -> np.ndarray:
+    from common.robot.gripper import flip_about_z
+
+    return np.asarray(flip_about_z(T), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Grasps after flipping: M = N (no flip) or 2N rows; row i < N is grasp i, row N + i its flip."""
+
+    grasp: np.ndarray  # (M, 4, 4) hand pose at closing
+    standoff: np.ndarray  # (M, 4, 4)
+    pushed: np.ndarray  # (M, 4, 4) grasp pushed forward: where grasp_line drives to
+    score: np.ndarray  # (M,)
+    ids: np.ndarray  # (M,) grasp id of the source grasp
+    flipped: np.ndarray  # (M,) bool
+
+    def __len__(self) -> int:
+        return len(self.score)
+
+    def key(self, i: int) -> tuple[int, bool]:
+        return int(self.ids[i]), bool(self.flipped[i])
+
+
+def make_candidates(grasps: np.ndarray, scores: np.ndarray, ids: np.ndarray | None,
+                    w: SelectionWeights) -> Candidates:
+    grasps = np.asarray(grasps, dtype=np.float64).reshape(-1, 4, 4)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if len(scores) != len(grasps):
+        raise ValueError(f"{len(scores)} scores for {len(grasps)} grasps")
+    ids = np.arange(len(grasps), dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64)
+    flipped = np.zeros(len(grasps), dtype=bool)
+    if w.flip and len(grasps):
+        grasps = np.concatenate([grasps, _flip_about_z(grasps)])
+        scores = np.concatenate([scores, scores])
+        ids = np.concatenate([ids, ids])
+        flipped = np.concatenate([flipped, ~flipped])
+    return Candidates(
+        grasp=grasps, standoff=translate_z(grasps, -w.standoff_m), pushed=translate_z(grasps, w.push_m),
+        score=scores, ids=ids, flipped=flipped,
+    )
+
+
+def grasp_cost(standoffs: np.ndarray, scores: np.ndarray, prev: np.ndarray | None,
+               home: np.ndarray | None, w: SelectionWeights) -> np.ndarray:
+    """The paper's cost C of each standoff (M,), with the sign and |<q1,q2>| it means (module doc)."""
+    standoffs = np.asarray(standoffs, dtype=np.float64).reshape(-1, 4, 4)
+    cost = w.w_s * np.maximum(w.s_min - np.asarray(scores, dtype=np.float64), 0.0)
+    if prev is not None:
+        cost = cost + w.w_prev * pose_distance(standoffs, np.asarray(prev, dtype=np.float64), w.w_q)
+    if home is not None:
+        cost = cost + w.w_home * pose_distance(standoffs, np.asarray(home, dtype=np.float64), w.w_q)
+    return cost
+
+
+@dataclass(frozen=True)
+class Feasible:
+    """What the checks found for the first feasible candidate."""
+
+    index: int
+    q_standoff: np.ndarray  # (7,)
+    path: np.ndarray  # (K, 7) from the current configuration to the standoff
+    path_kind: Literal["straight", "rrt"]
+    line: np.ndarray  # (L, 7) standoff -> pushed grasp
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    feasible: Feasible | None
+    n_ik_ok: int
+    n_checked: int
+    rejected: dict[str, int]
+
+
+class FeasibilityChecker(Protocol):
+    def check(self, cands: Candidates, order: np.ndarray) -> CheckReport: ...
+
+
+@dataclass(frozen=True)
+class Selection:
+    """The chosen grasp (``index`` is None when no candidate is feasible)."""
+
+    index: int | None
+    grasp_id: int | None
+    flipped: bool
+    score: float | None
+    cost: float | None
+    grasp: np.ndarray | None  # (4, 4) hand pose at closing
+    standoff: np.ndarray | None  # (4, 4)
+    pushed: np.ndarray | None  # (4, 4)
+    q_standoff: np.ndarray | None
+    path: np.ndarray | None
+    path_kind: str | None
+    line: np.ndarray | None
+    n_candidates: int
+    n_ik_ok: int
+    n_checked: int
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def found(self) -> bool:
+        return self.index is not None
+
+    @property
+    def key(self) -> tuple[int, bool] | None:
+        return None if self.grasp_id is None else (self.grasp_id, self.flipped)
+
+
+def select_grasp(grasps: np.ndarray, scores: np.ndarray, prev: np.ndarray | None,
+                 home: np.ndarray | None, weights: SelectionWeights | None = None, *,
+                 ids: np.ndarray | None = None,
+                 checker: FeasibilityChecker | None = None) -> Selection:
+    """Choose the grasp to approach: flip, standoff, cost, then the checks in cost order.
+
+    grasps (N, 4, 4) hand poses at closing in base; scores (N,); prev the previous chosen
+    standoff (4, 4) or None; home the hand pose at home (4, 4) or None. Without a checker the
+    cheapest candidate is returned unchecked (cost-only use, tests).
+    """
+    w = weights or SelectionWeights()
+    cands = make_candidates(grasps, scores, ids, w)
+    if not len(cands):
+        return Selection(None, None, False, None, None, None, None, None, None, None, None, None, 0, 0, 0,
+                         {"no_grasps": 1})
+    cost = grasp_cost(cands.standoff, cands.score, prev, home, w)
+    order = np.argsort(cost, kind="stable")
+    if checker is None:
+        i = int(order[0])
+        feas, report = None, CheckReport(None, 0, 1, {})
+    else:
+        report = checker.check(cands, order)
+        feas = report.feasible
+        if feas is None:
+            return Selection(None, None, False, None, None, None, None, None, None, None, None, None,
+                             len(cands), report.n_ik_ok, report.n_checked, dict(report.rejected))
+        i = feas.index
+    return Selection(
+        index=i, grasp_id=int(cands.ids[i]), flipped=bool(cands.flipped[i]), score=float(cands.score[i]),
+        cost=float(cost[i]), grasp=cands.grasp[i], standoff=cands.standoff[i], pushed=cands.pushed[i],
+        q_standoff=None if feas is None else feas.q_standoff,
+        path=None if feas is None else feas.path,
+        path_kind=None if feas is None else feas.path_kind,
+        line=None if feas is None else feas.line,
+        n_candidates=len(cands), n_ik_ok=report.n_ik_ok, n_checked=report.n_checked,
+        rejected=dict(report.rejected),
+    )
+
+
+# --- the checks on the Panda model ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CheckParams:
+    standoff_clearance_m: float = 0.05
+    line_clearance_m: float = 0.015
+    line_step_m: float = 0.015
+    ik_mode: IKMode = "batched"
+    paper_ik_time_s: float = 0.005
+    path_step_rad: float = 0.05
+    rrt_time_s: float = 0.05
+    max_rrt_per_tick: int = 1
+    max_checked: int = 64
+    ik_pos_tol_m: float = 1e-3
+    ik_rot_tol_rad: float = 1e-2
+    ik_iters: int = 40
+    ik_restarts: int = 1
+    ik_chunk: int = 64
+    use_table: bool = True
+
+
+class SeedBank:
+    """Solved (pose, configuration) pairs: a new IK target starts from the nearest pose's solution.
+
+    Damped least squares from the current configuration often stalls on a standoff turned far
+    from the present hand orientation (home looks down, handover standoffs look forward); the
+    grasp set is clustered, so the solution of a nearby pose is a seed a few iterations away.
+    """
+
+    def __init__(self, size: int = 256, w_rot: float = 0.5):
+        self.size, self.w_rot = size, w_rot
+        self.p = np.zeros((0, 3))
+        self.quat = np.zeros((0, 4))
+        self.Q = np.zeros((0, 7))
+
+    def __len__(self) -> int:
+        return len(self.Q)
+
+    def add(self, T: np.ndarray, Q: np.ndarray) -> None:
+        from common.geometry import matrix_to_quat
+
+        T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+        self.p = np.concatenate([self.p, T[:, :3, 3]])[-self.size:]
+        self.quat = np.concatenate([self.quat, matrix_to_quat(T[:, :3, :3])])[-self.size:]
+        self.Q = np.concatenate([self.Q, np.asarray(Q, dtype=np.float64).reshape(-1, 7)])[-self.size:]
+
+    def nearest(self, T: np.ndarray) -> np.ndarray:
+        """Seeds (M, 7) for targets (M, 4, 4); rows of NaN where the bank is empty."""
+        from common.geometry import matrix_to_quat
+
+        T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+        if not len(self):
+            return np.full((len(T), 7), np.nan)
+        dp = ((T[:, None, :3, 3] - self.p[None]) ** 2).sum(-1)
+        dq = 1.0 - np.abs(matrix_to_quat(T[:, :3, :3]) @ self.quat.T)
+        return self.Q[np.argmin(dp + self.w_rot * dq, axis=1)]
+
+
+def _canonical_standoffs() -> np.ndarray:
+    """Hand poses in the handover zone looking forward, sideways and down, four rolls each."""
+    from common.geometry import make_transform, rot_axis
+
+    out = []
+    base_R = rot_axis("y", np.pi / 2)  # z forward (+x), x down
+    for yaw, pitch in ((0.0, 0.0), (0.0, 0.5), (0.0, -0.5), (0.6, 0.0), (-0.6, 0.0), (0.0, np.pi / 2)):
+        for roll in (0.0, np.pi / 2, np.pi, -np.pi / 2):
+            R = rot_axis("z", yaw) @ rot_axis("y", pitch) @ base_R @ rot_axis("z", roll)
+            out.append(make_transform(R, [0.45, 0.0, 0.42]))
+    return np.stack(out)
+
+
+class RobotChecker:
+    """IK, clearance and path checks of candidates on the Panda model, against one hand cloud.
+
+    Build one per process (it holds the kinematics, the sphere model and warm IK seeds); call
+    `update(q_current, hand_points)` every tick before `select_grasp(..., checker=self)`.
+    """
+
+    def __init__(self, params: CheckParams | None = None, kin=None, spheres=None):
+        from common.robot.collision import SphereModel
+        from common.robot.kinematics import PandaKinematics
+
+        self.p = params or CheckParams()
+        self.kin = kin or PandaKinematics()
+        self.spheres = spheres or SphereModel(self.kin)
+        self.q = np.array(self.kin.limits.q_home, dtype=np.float64)
+        self.hand = np.zeros((0, 3))
+        self._seeds: dict[tuple[int, bool], np.ndarray] = {}
+        self.last_ik_s = 0.0
+        self._rng = np.random.default_rng(0)
+        self.bank = SeedBank()
+        self._prime_bank()
+
+    def _prime_bank(self) -> None:
+        from common.robot.ik import solve_ik_one
+
+        for T in _canonical_standoffs():
+            res = solve_ik_one(self.kin, T, self.q, frame="hand", pos_tol=self.p.ik_pos_tol_m,
+                               rot_tol=self.p.ik_rot_tol_rad, time_limit=0.05, rng=self._rng)
+            if bool(res.success[0]):
+                self.bank.add(T, res.q)
+
+    def update(self, q_current: np.ndarray, hand_points: np.ndarray) -> None:
+        self.q = np.asarray(q_current, dtype=np.float64).reshape(7)
+        self.hand = np.asarray(hand_points, dtype=np.float64).reshape(-1, 3)
+
+    # -- pieces, each usable alone (tests, bench) --
+
+    def clearance(self, Q: np.ndarray) -> np.ndarray:
+        """Smallest signed distance (m) of the arm spheres to the hand points, per row of Q (K, 7)."""
+        Q = np.asarray(Q, dtype=np.float64).reshape(-1, 7)
+        if not len(self.hand):
+            return np.full(len(Q), np.inf)
+        d = self.spheres.signed_distance_batch(Q, self.hand)
+        return np.asarray(d, dtype=np.float64).reshape(len(Q))
+
+    def valid(self, Q: np.ndarray, clearance: float) -> np.ndarray:
+        Q = np.asarray(Q, dtype=np.float64).reshape(-1, 7)
+        ok = self.kin.limits.within(Q) & (self.clearance(Q) >= clearance)
+        if self.p.use_table and hasattr(self.spheres, "table_ok"):
+            ok &= np.asarray(self.spheres.table_ok(Q), dtype=bool)
+        if hasattr(self.spheres, "self_collision_free"):
+            ok &= np.asarray(self.spheres.self_collision_free(Q), dtype=bool)
+        return ok
+
+    def ik_batch(self, targets: np.ndarray, keys: list[tuple[int, bool]]) -> tuple[np.ndarray, np.ndarray]:
+        from common.robot.ik import solve_ik
+
+        seeds = self.bank.nearest(targets)
+        seeds[np.isnan(seeds[:, 0])] = self.q
+        for r, k in enumerate(keys):
+            s = self._seeds.get(k)
+            if s is not None:
+                seeds[r] = s
+        t0 = time.perf_counter()
+        res = solve_ik(self.kin, targets, seeds, frame="hand", pos_tol=self.p.ik_pos_tol_m,
+                       rot_tol=self.p.ik_rot_tol_rad, max_iters=self.p.ik_iters,
+                       restarts=self.p.ik_restarts, rng=self._rng)
+        self.last_ik_s = time.perf_counter() - t0
+        ok = np.asarray(res.success, dtype=bool)
+        if ok.any():
+            idx = np.flatnonzero(ok)[:: max(1, int(ok.sum()) // 16)]  # a few per tick keep it fresh
+            self.bank.add(targets[idx], res.q[idx])
+        return np.asarray(res.q, dtype=np.float64), ok
+
+    def ik_one(self, target: np.ndarray, key: tuple[int, bool]) -> np.ndarray | None:
+        from common.robot.ik import solve_ik_one
+
+        seed = self._seeds.get(key)
+        if seed is None:
+            seed = self.bank.nearest(target[None])[0]
+            if np.isnan(seed[0]):
+                seed = self.q
+        res = solve_ik_one(self.kin, target, seed, frame="hand", pos_tol=self.p.ik_pos_tol_m,
+                           rot_tol=self.p.ik_rot_tol_rad, time_limit=self.p.paper_ik_time_s, rng=self._rng)
+        if not bool(np.asarray(res.success).reshape(-1)[0]):
+            return None
+        return np.asarray(res.q, dtype=np.float64).reshape(7)
+
+    def joint_path(self, q_goal: np.ndarray, rrt_left: int) -> tuple[np.ndarray | None, str]:
+        """Straight line first; RRT-Connect if blocked and allowed. (path, kind) or (None, reason)."""
+        from common.robot import paths
+
+        n = max(2, int(np.ceil(np.max(np.abs(q_goal - self.q)) / self.p.path_step_rad)) + 1)
+        line = self.q[None] + np.linspace(0.0, 1.0, n)[:, None] * (q_goal - self.q)[None]
+        if bool(np.all(self.valid(line, self.p.standoff_clearance_m))):
+            return line, "straight"
+        if rrt_left <= 0:
+            return None, "path_blocked"
+        path = paths.rrt_connect(
+            self.q, q_goal, lambda q: bool(self.valid(q[None], self.p.standoff_clearance_m)[0]),
+            time_limit=self.p.rrt_time_s,
+        )
+        if path is None:
+            return None, "path_blocked"
+        return np.asarray(path, dtype=np.float64), "rrt"
+
+    def grasp_line(self, standoff: np.ndarray, pushed: np.ndarray, q_standoff: np.ndarray) -> np.ndarray | None:
+        """IK'd straight Cartesian line standoff -> pushed grasp, clear of the hand; None if not."""
+        from common.robot.ik import solve_ik
+
+        length = float(np.linalg.norm(pushed[:3, 3] - standoff[:3, 3]))
+        n = max(2, int(np.ceil(length / self.p.line_step_m)) + 1)
+        s = np.linspace(0.0, 1.0, n)[1:]
+        targets = np.repeat(standoff[None], len(s), axis=0)
+        targets[:, :3, 3] = standoff[:3, 3] + s[:, None] * (pushed[:3, 3] - standoff[:3, 3])
+        # seeded from the standoff solution: the line is short, so each point is a small step
+        res = solve_ik(self.kin, targets, np.repeat(q_standoff[None], len(s), axis=0), frame="hand",
+                       pos_tol=self.p.ik_pos_tol_m, rot_tol=self.p.ik_rot_tol_rad,
+                       max_iters=self.p.ik_iters, restarts=0)
+        if not bool(np.all(res.success)):
+            return None
+        Q = np.vstack([q_standoff[None], np.asarray(res.q, dtype=np.float64)])
+        # a continuous line: no joint may jump between samples (a branch switch of the IK)
+        if np.max(np.abs(np.diff(Q, axis=0))) > 0.3:
+            return None
+        if not bool(np.all(self.valid(Q, self.p.line_clearance_m))):
+            return None
+        return Q
+
+    def gripper_clear(self, grasp: np.ndarray) -> bool:
+        from common.robot.gripper import gripper_collision
+
+        if not len(self.hand):
+            return True
+        return not bool(np.any(gripper_collision(grasp, self.hand)))
+
+    # -- the checker --
+
+    def check(self, cands: Candidates, order: np.ndarray) -> CheckReport:
+        rejected: dict[str, int] = {}
+
+        def reject(reason: str, n: int = 1) -> None:
+            if n:
+                rejected[reason] = rejected.get(reason, 0) + n
+
+        keys = [cands.key(i) for i in range(len(cands))]
+        order = np.asarray(order, dtype=np.int64)
+        # cheap vectorised gripper-box tests first, so IK is spent only where it can matter:
+        # the gripper at the standoff must already keep the clearance, and at the grasp it must
+        # not be inside the hand
+        if len(self.hand):
+            from common.robot.gripper import gripper_collision, gripper_min_distance
+
+            far = gripper_min_distance(cands.standoff[order], self.hand) >= self.p.standoff_clearance_m
+            free = ~gripper_collision(cands.grasp[order], self.hand)
+            reject("standoff_clearance", int((~far).sum()))
+            reject("gripper_collision", int((far & ~free).sum()))
+            order = order[far & free]
+
+        n_ik_ok, checked, rrt_left = 0, 0, self.p.max_rrt_per_tick
+        chunk = self.p.ik_chunk if self.p.ik_chunk > 0 else max(1, len(order))
+        for c0 in range(0, len(order), chunk):
+            part = order[c0:c0 + chunk]
+            if self.p.ik_mode == "batched":
+                Q, ok = self.ik_batch(cands.standoff[part], [keys[i] for i in part])
+                n_ik_ok += int(ok.sum())
+                for r in np.flatnonzero(ok):
+                    self._seeds[keys[part[r]]] = Q[r]
+            for r, i in enumerate(part):
+                i = int(i)
+                if checked >= self.p.max_checked:
+                    reject("check_budget")
+                    return CheckReport(None, n_ik_ok, checked, rejected)
+                if self.p.ik_mode == "batched":
+                    if not ok[r]:
+                        reject("no_ik")
+                        continue
+                    q_s = Q[r]
+                else:
+                    q_s = self.ik_one(cands.standoff[i], keys[i])
+                    if q_s is None:
+                        reject("no_ik")
+                        continue
+                    n_ik_ok += 1
+                    self._seeds[keys[i]] = q_s
+                checked += 1
+                if not bool(self.valid(q_s[None], self.p.standoff_clearance_m)[0]):
+                    reject("standoff_clearance")
+                    continue
+                line = self.grasp_line(cands.standoff[i], cands.pushed[i], q_s)
+                if line is None:
+                    reject("line_blocked")
+                    continue
+                path, kind = self.joint_path(q_s, rrt_left)
+                if kind == "rrt":
+                    rrt_left -= 1
+                if path is None:
+                    reject(kind)
+                    continue
+                self._trim_seeds()
+                return CheckReport(Feasible(i, q_s, path, kind, line), n_ik_ok, checked, rejected)
+        self._trim_seeds()
+        return CheckReport(None, n_ik_ok, checked, rejected)
+
+    def _trim_seeds(self) -> None:
+        if len(self._seeds) > 4096:  # grasp ids keep coming: forget the oldest
+            self._seeds = dict(list(self._seeds.items())[-2048:])
+
+
+# --- helpers for the service -------------------------------------------------------------------
+
+
+def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(position error m, rotation error rad) between two poses."""
+    return (float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])), float(rotation_angle(T_a[:3, :3], T_b[:3, :3])))
+
+
+def clear_pose(object_points: np.ndarray, hand_points: np.ndarray, toward: np.ndarray,
+               distance_m: float = 0.25, clearance_m: float = 0.10) -> np.ndarray | None:
+    """A hand pose looking at the object from ``distance_m`` on the robot's side, clear of the hand.
+
+    Used when no grasp is feasible: the robot "tracks" the object, staying away from it. z points
+    from the pose to the object centroid (an approach direction), y is kept horizontal; the pose
+    is moved back until every hand point is ``clearance_m`` away from its origin.
+    """
+    obj = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
+    if not len(obj):
+        return None
+    c = obj.mean(axis=0)
+    d = np.asarray(toward, dtype=np.float64) - c
+    d[2] = 0.0  # back off horizontally, toward the robot
+    if np.linalg.norm(d) < 1e-6:
+        d = np.array([-1.0, 0.0, 0.0])
+    d /= np.linalg.norm(d)
+    z = -d
+    y = np.cross(z, [0.0, 0.0, 1.0])
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    hand = np.asarray(hand_points, dtype=np.float64).reshape(-1, 3)
+    for extra in np.arange(0.0, 0.31, 0.05):
+        p = c + (distance_m + extra) * d
+        if not len(hand) or np.min(np.linalg.norm(hand - p, axis=1)) >= clearance_m:
+            T = np.eye(4)
+            T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, p
+            return T
+    return None
