@@ -28,6 +28,14 @@ class Scene:
     boxes: list[tuple[np.ndarray, np.ndarray, int]] = field(default_factory=list)
     wall_z: float = 2.5
     keypoints: dict[str, np.ndarray] = field(default_factory=dict)
+    colors: dict[int, tuple[int, int, int]] = field(default_factory=lambda: dict(COLORS))
+    noise: float = 0.0  # colour noise std (uint8 levels)
+
+    def rotated(self, R: np.ndarray, about: np.ndarray) -> "Scene":
+        """The spheres and keypoints turned by R about a point (boxes stay axis-aligned)."""
+        rot = lambda p: about + R @ (np.asarray(p) - about)  # noqa: E731
+        return Scene([(rot(c), r, k) for c, r, k in self.spheres], list(self.boxes), self.wall_z,
+                     {k: rot(v) for k, v in self.keypoints.items()}, dict(self.colors), self.noise)
 
 
 def intrinsics(width: int, height: int, hfov_deg: float = 70.0) -> m.Intrinsics:
@@ -97,8 +105,11 @@ def render(scene: Scene, intr: m.Intrinsics) -> tuple[np.ndarray, np.ndarray, np
         lab[closer] = label
     depth = np.round(z * 1000).astype(np.uint16)
     color = np.zeros(dx.shape + (3,), dtype=np.uint8)
-    for label, rgb in COLORS.items():
+    for label, rgb in scene.colors.items():
         color[lab == label] = rgb
+    if scene.noise > 0:
+        rng = np.random.default_rng(int(depth.sum()) % (2**32))
+        color = np.clip(color + rng.normal(0, scene.noise, color.shape), 0, 255).astype(np.uint8)
     return depth, color, lab
 
 
@@ -127,3 +138,55 @@ def frame_messages(
         keypoints={k: m.Keypoint(position=tuple(float(x) for x in p), confidence=1.0) for k, p in scene.keypoints.items()},
     )
     return frame, body, lab
+
+
+def random_hand_scene(rng: np.random.Generator, with_object: bool) -> Scene:
+    """A hand at a random place, size, roll and skin tone; the object (if any) in a random colour."""
+    palm = np.array([rng.uniform(-0.25, 0.25), rng.uniform(-0.12, 0.12), rng.uniform(0.6, 1.1)])
+    scene = hand_scene(palm, with_object=with_object, scale=rng.uniform(0.85, 1.15))
+    a = rng.uniform(-0.6, 0.6)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+    scene = scene.rotated(R, palm)
+    skin = np.array([205, 150, 120]) * rng.uniform(0.55, 1.1) + rng.uniform(-15, 15, 3)
+    scene.colors[HAND] = tuple(int(v) for v in np.clip(skin, 0, 255))
+    scene.colors[OBJECT] = tuple(int(v) for v in rng.integers(0, 256, 3))
+    scene.colors[0] = tuple(int(v) for v in rng.integers(60, 200, 3))
+    scene.wall_z = rng.uniform(1.6, 3.0)
+    scene.noise = 6.0
+    return scene
+
+
+def write_recording(path, n_frames: int = 20, seed: int = 0, with_object: bool = False, width: int = 320,
+                    height: int = 180, fps: float = 15.0, body_latency_s: float = 0.2, truth: bool = True,
+                    cell: str = "cell0") -> None:
+    """A synthetic MCAP recording in the recorder's format: camera/rgbd, camera/body (late by
+    ``body_latency_s`` in log time, stamped with the image's capture time) and sim/truth."""
+    from mcap.writer import CompressionType, Writer
+
+    from common import codec
+    from common.keys import Keys
+
+    keys = Keys(cell)
+    rng = np.random.default_rng(seed)
+    events: list[tuple[int, str, m.Message]] = []
+    t0 = 1_000_000_000
+    for k in range(n_frames):
+        stamp = t0 + int(k * 1e9 / fps)
+        scene = random_hand_scene(rng, with_object)
+        frame, body, lab = frame_messages(scene, width, height, stamp_ns=stamp)
+        events.append((stamp, keys.rgbd, frame))
+        events.append((stamp + int(body_latency_s * 1e9), keys.body, body))
+        if truth:
+            events.append((stamp + 1000, keys.truth, m.GroundTruth(
+                header=m.Header(stamp_ns=stamp), segmentation=lab, camera_stamp_ns=stamp)))
+    events.sort(key=lambda e: e[0])
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="handover-synthetic")
+        channels: dict[str, int] = {}
+        for t, key, msg in events:
+            if key not in channels:
+                sid = w.register_schema(type(msg).__name__, "jsonschema", b"{}")
+                channels[key] = w.register_channel(key, "msgpack", sid)
+            w.add_message(channels[key], log_time=t, publish_time=msg.header.stamp_ns, data=codec.encode(msg))
+        w.finish()

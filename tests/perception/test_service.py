@@ -69,3 +69,19 @@ def test_service_publishes_clouds_and_counts_rejected_frames(bus, start_service)
     assert mm, (metrics.latest(), svc.log())
     assert mm.counters.get("published", 0) >= 4
     assert svc.alive()
+
+
+def test_service_on_a_replayed_recording_publishes_clouds(bus, start_service, tmp_path):
+    rec = tmp_path / "handover.mcap"
+    syn.write_recording(rec, n_frames=10, seed=5, with_object=True, width=320, height=180)
+    clouds = bus.subscribe("perception/clouds", m.HandObjectClouds, queue=32)
+    rgbd = bus.subscribe("camera/rgbd", m.RgbdFrame, queue=32)
+    svc = start_service("services.perception.service", "--set", "segmenter=depth", "--set", "source.camera=replay",
+                        "--set", "source.body=replay", "--set", f"source.replay_path={rec}")
+    got = []
+    wait_for(lambda: got.extend(clouds.drain()) or len(got) >= 8, 20.0)
+    assert len(got) >= 8, svc.log()
+    # replayed stamps are moved to now, and the frames are republished for the recorder
+    assert abs(got[-1].header.stamp_ns - time.time_ns()) < 5e9
+    assert rgbd.received >= 8
+    assert all(len(c.object_points) >= 30 for c in got)

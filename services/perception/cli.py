@@ -1,0 +1,142 @@
+"""`handover perception ...`: the label-free training pipeline of the hand segmentation network.
+
+    handover perception label RECORDING.mcap -o DATASET      bare-hand recording -> masks, no annotation
+    handover perception train DATASET -o MODEL.pt            train the FCN from scratch (progress bar)
+    handover perception eval MODEL.pt DATASET                pixel accuracy, fwIoU, mean IoU, hand IoU
+
+A recording is an MCAP file of the bus (``handover record``) with camera/rgbd and camera/body,
+e.g. of the sim's bare_hand scenario; with sim/truth in it (the sim run with --truth), `label`
+also stores the ground-truth masks and prints how well the label-free masks match them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from common.errors import HandoverError
+
+
+def _label(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from services.perception.labels import LabelConfig, label_frame, mask_iou, paired_frames, read_recording, truth_sample, write_dataset
+
+    cfg = LabelConfig(radius_m=args.radius, close_px=args.close, size=args.size, min_points=args.min_points)
+    samples, ious = [], []
+    n_frames = 0
+    for rec in args.recordings:
+        bodies, stream = read_recording(rec)
+        for k, (frame, body, truth) in enumerate(paired_frames(stream, bodies)):
+            n_frames += 1
+            if k % args.every:
+                continue
+            if args.from_truth:
+                if truth is None:
+                    continue
+                s = truth_sample(frame, body, truth, cfg)
+            else:
+                s = label_frame(frame, body, cfg, truth)
+            if s is None:
+                continue
+            samples.append(s)
+            if s.truth is not None and not args.from_truth:
+                ious.append(mask_iou(s.mask, s.truth))
+            if args.max_frames and len(samples) >= args.max_frames:
+                break
+    meta = {"recordings": [str(r) for r in args.recordings], "frames_read": n_frames,
+            "labels": "sim ground truth" if args.from_truth else "label-free (palm crop + morphological close)",
+            "radius_m": cfg.radius_m, "close_px": cfg.close_px}
+    if ious:
+        meta["label_iou_vs_truth"] = float(np.mean(ious))
+    ds = write_dataset(args.output, samples, meta)
+    print(json.dumps({"dataset": str(args.output), **{k: v for k, v in ds.meta.items() if k != "recordings"}}, indent=2))
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from services.perception.labels import load_dataset
+    from services.perception.train import train
+
+    data = load_dataset(args.dataset)
+    t = time.perf_counter()
+    res = train(data, args.output, arch=args.arch, steps=args.steps, batch=args.batch, lr=args.lr,
+                seed=args.seed, device=args.device, threads=args.threads)
+    out = {"model": str(args.output), "arch": args.arch, "steps": res.steps, "seconds": round(time.perf_counter() - t, 1),
+           "first_loss": round(res.losses[0], 4), "final_loss": round(sum(res.losses[-20:]) / len(res.losses[-20:]), 4),
+           "val": res.val.as_dict() if res.val else None}
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from services.perception.labels import load_dataset
+    from services.perception.train import evaluate
+
+    data = load_dataset(args.dataset)
+    met = evaluate(args.model, data, args.device, use_truth=not args.labels)
+    against = "ground truth" if (data.truth is not None and not args.labels) else "dataset labels"
+    print(f"{met.n_images} images, against {against}")
+    print(f"pixel accuracy  {100 * met.pixel_accuracy:6.2f} %   (paper 99.7 %)")
+    print(f"fwIoU           {100 * met.fw_iou:6.2f} %   (paper 99.5 %)")
+    print(f"mean IoU        {100 * met.mean_iou:6.2f} %   (paper 68.0 %)")
+    print(f"hand IoU        {100 * met.hand_iou:6.2f} %")
+    if args.json:
+        print(json.dumps(met.as_dict()))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="handover perception", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    lp = sub.add_parser("label", help="bare-hand recording(s) -> label-free training masks")
+    lp.add_argument("recordings", nargs="+", type=Path, metavar="RECORDING.mcap")
+    lp.add_argument("-o", "--output", type=Path, required=True, metavar="DATASET", help="output directory")
+    lp.add_argument("--radius", type=float, default=0.20, help="crop radius around the palm, m (default 0.20)")
+    lp.add_argument("--close", type=int, default=7, help="morphological close kernel, px at the output size (default 7)")
+    lp.add_argument("--size", type=int, default=160, help="network input side, px (default 160)")
+    lp.add_argument("--min-points", type=int, default=200, help="skip frames with fewer cropped points")
+    lp.add_argument("--every", type=int, default=1, help="use every N-th paired frame")
+    lp.add_argument("--max-frames", type=int, default=0, help="stop after this many samples (0 = all)")
+    lp.add_argument("--from-truth", action="store_true",
+                    help="masks from the sim's ground truth instead (evaluation sets with objects; not for training claims)")
+    lp.set_defaults(func=_label)
+
+    tp = sub.add_parser("train", help="train the hand segmentation network from scratch")
+    tp.add_argument("dataset", type=Path, metavar="DATASET")
+    tp.add_argument("-o", "--output", type=Path, required=True, metavar="MODEL.pt")
+    tp.add_argument("--arch", choices=("light", "fpn_resnet50"), default="light")
+    tp.add_argument("--steps", type=int, default=1500)
+    tp.add_argument("--batch", type=int, default=16)
+    tp.add_argument("--lr", type=float, default=3e-3)
+    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
+    tp.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    tp.set_defaults(func=_train)
+
+    ep = sub.add_parser("eval", help="pixel accuracy, fwIoU, mean IoU and hand IoU of a model on a dataset")
+    ep.add_argument("model", type=Path, metavar="MODEL.pt")
+    ep.add_argument("dataset", type=Path, metavar="DATASET")
+    ep.add_argument("--device", default="auto")
+    ep.add_argument("--labels", action="store_true", help="score against the dataset's labels even when it has ground truth")
+    ep.add_argument("--json", action="store_true", help="also print the metrics as one JSON line")
+    ep.set_defaults(func=_eval)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except HandoverError as exc:
+        print(f"handover perception {args.cmd}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,169 @@
+"""Training and evaluation of the hand segmentation network on a `labels.py` dataset.
+
+Training is from scratch (no pretrained weights are available here): BCE plus soft Dice on the
+logits, Adam, flips and colour jitter (skin tone, lighting). Evaluation reports the paper's
+numbers: pixel accuracy, frequency-weighted IoU, mean IoU over {background, hand}, and hand IoU.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import HandoverError
+from services.perception.labels import Dataset
+
+
+@dataclass(frozen=True)
+class SegMetrics:
+    pixel_accuracy: float
+    fw_iou: float
+    mean_iou: float
+    hand_iou: float
+    n_images: int
+
+    def as_dict(self) -> dict:
+        return {"pixel_accuracy": self.pixel_accuracy, "fw_iou": self.fw_iou, "mean_iou": self.mean_iou,
+                "hand_iou": self.hand_iou, "n_images": self.n_images}
+
+
+def seg_metrics(pred: np.ndarray, truth: np.ndarray) -> SegMetrics:
+    """The paper's metrics over a set of binary masks (class 0 background, 1 hand)."""
+    p = pred.astype(bool).ravel()
+    t = truth.astype(bool).ravel()
+    conf = np.array([[np.sum(~t & ~p), np.sum(~t & p)], [np.sum(t & ~p), np.sum(t & p)]], dtype=np.float64)
+    total = conf.sum()
+    tp = np.diag(conf)
+    union = conf.sum(0) + conf.sum(1) - tp
+    iou = np.where(union > 0, tp / np.maximum(union, 1), 1.0)
+    freq = conf.sum(1) / total
+    return SegMetrics(float(tp.sum() / total), float((freq * iou).sum()), float(iou.mean()), float(iou[1]),
+                      int(pred.shape[0]) if pred.ndim == 3 else 1)
+
+
+@dataclass
+class TrainResult:
+    losses: list[float] = field(default_factory=list)
+    val: SegMetrics | None = None
+    seconds: float = 0.0
+    steps: int = 0
+
+
+def _augment(rng: np.random.Generator, x, y):
+    import torch
+
+    if rng.random() < 0.5:
+        x, y = x.flip(-1), y.flip(-1)
+    b = x.shape[0]
+    gain = torch.from_numpy(rng.uniform(0.7, 1.3, (b, 3, 1, 1)).astype(np.float32))  # per-channel: skin tones, white balance
+    bright = torch.from_numpy(rng.uniform(-30, 30, (b, 1, 1, 1)).astype(np.float32))
+    x = (x * gain + bright).clamp(0, 255)
+    return x, y
+
+
+def train(
+    data: Dataset,
+    out: Path | None,
+    arch: str = "light",
+    steps: int = 2000,
+    batch: int = 16,
+    lr: float = 2e-3,
+    val_frac: float = 0.1,
+    seed: int = 0,
+    device: str = "cpu",
+    threads: int = 1,
+    progress: bool = True,
+    log_every: int = 10,
+) -> TrainResult:
+    """Train a `HandSegNet` on ``data`` for ``steps`` batches; save to ``out`` (when given)."""
+    import torch
+    import torch.nn.functional as F
+    from tqdm import tqdm
+
+    from services.perception.net import HandSegNet, resolve_device, save_checkpoint
+
+    if len(data) < 2:
+        raise HandoverError(f"a dataset of {len(data)} images is too small to train on")
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    rng = np.random.default_rng(seed)
+    dev = resolve_device(device)
+    n = len(data)
+    order = rng.permutation(n)
+    n_val = max(1, int(round(n * val_frac))) if n >= 10 else 0
+    val_idx, train_idx = order[:n_val], order[n_val:]
+    images = torch.from_numpy(data.images).permute(0, 3, 1, 2).contiguous()
+    masks = torch.from_numpy(data.masks.astype(np.float32))[:, None]
+    model = HandSegNet(arch).to(dev)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
+    res = TrainResult()
+    t0 = time.perf_counter()
+    bar = tqdm(range(steps), desc=f"train {arch}", unit="step", disable=not progress)
+    running = None
+    for step in bar:
+        idx = rng.choice(train_idx, size=min(batch, len(train_idx)), replace=len(train_idx) < batch)
+        x, y = _augment(rng, images[idx].float(), masks[idx])
+        x, y = x.to(dev), y.to(dev)
+        model.train()
+        logits = model(x)
+        prob = torch.sigmoid(logits)
+        inter = (prob * y).sum((1, 2, 3))
+        dice = 1 - (2 * inter + 1) / (prob.sum((1, 2, 3)) + y.sum((1, 2, 3)) + 1)
+        loss = F.binary_cross_entropy_with_logits(logits, y) + dice.mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        v = float(loss.detach())
+        res.losses.append(v)
+        running = v if running is None else 0.9 * running + 0.1 * v
+        if step % log_every == 0:
+            bar.set_postfix(loss=f"{running:.3f}")
+    res.steps = steps
+    res.seconds = time.perf_counter() - t0
+    if n_val:
+        model.eval()
+        pred = predict(model, data.images[val_idx], dev)
+        res.val = seg_metrics(pred, data.masks[val_idx])
+    if out is not None:
+        info = {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "train_images": int(len(train_idx)),
+                "seconds": round(res.seconds, 1), "final_loss": float(np.mean(res.losses[-20:])),
+                "dataset": data.meta, "val": res.val.as_dict() if res.val else None}
+        save_checkpoint(Path(out), model, int(data.images.shape[1]), info)
+    return res
+
+
+def predict(model, images: np.ndarray, device="cpu", batch: int = 32, threshold: float = 0.5) -> np.ndarray:
+    """(N, S, S, 3) uint8 -> (N, S, S) bool masks."""
+    import torch
+
+    out = []
+    logit_thr = float(np.log(threshold / (1 - threshold)))
+    with torch.inference_mode():
+        for i in range(0, len(images), batch):
+            x = torch.from_numpy(np.ascontiguousarray(images[i : i + batch])).permute(0, 3, 1, 2).float().to(device)
+            out.append((model(x)[:, 0] > logit_thr).cpu().numpy())
+    return np.concatenate(out) if out else np.zeros((0,) + images.shape[1:3], bool)
+
+
+def evaluate(checkpoint: Path, data: Dataset, device: str = "auto", use_truth: bool = True) -> SegMetrics:
+    """The checkpoint on a dataset; against its ground truth when it has one, else its labels."""
+    from services.perception.net import load_checkpoint, resolve_device
+
+    dev = resolve_device(device)
+    model, meta = load_checkpoint(checkpoint, dev)
+    if meta["input_size"] != data.images.shape[1]:
+        import cv2
+
+        s = meta["input_size"]
+        images = np.stack([cv2.resize(im, (s, s), interpolation=cv2.INTER_AREA) for im in data.images])
+        pred = predict(model, images, dev)
+        pred = np.stack([cv2.resize(p.astype(np.uint8), data.images.shape[1:3][::-1], interpolation=cv2.INTER_NEAREST) for p in pred])
+    else:
+        pred = predict(model, data.images, dev)
+    truth = data.truth if (use_truth and data.truth is not None) else data.masks
+    return seg_metrics(pred, truth)

@@ -1,0 +1,80 @@
+"""The label-free pipeline on a bare-hand recording, training steps, evaluation metrics, CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from services.perception import synthetic as syn
+from services.perception.cli import main as cli_main
+from services.perception.labels import load_dataset
+from services.perception.net import HandSegNet, fold_batchnorm, load_checkpoint, save_checkpoint
+from services.perception.train import seg_metrics, train
+
+
+@pytest.fixture(scope="module")
+def bare_recording(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "bare_hand.mcap"
+    syn.write_recording(path, n_frames=12, seed=3, width=320, height=180)
+    return path
+
+
+def test_label_free_masks_match_the_ground_truth(bare_recording, tmp_path, capsys):
+    out = tmp_path / "ds"
+    assert cli_main(["label", str(bare_recording), "-o", str(out), "--size", "96"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    ds = load_dataset(out)
+    assert len(ds) == 12 and ds.images.shape == (12, 96, 96, 3) and ds.truth is not None
+    ious = [((a > 0) & (b > 0)).sum() / ((a > 0) | (b > 0)).sum() for a, b in zip(ds.masks, ds.truth)]
+    assert min(ious) >= 0.8
+    assert printed["label_iou_vs_truth"] >= 0.8
+
+
+def test_seg_metrics_on_known_masks():
+    truth = np.zeros((1, 10, 10), bool)
+    truth[0, :5] = True  # 50 hand pixels
+    pred = truth.copy()
+    pred[0, 5, :] = True  # 10 false positives
+    met = seg_metrics(pred, truth)
+    assert met.pixel_accuracy == pytest.approx(0.9)
+    assert met.hand_iou == pytest.approx(50 / 60)
+    assert met.mean_iou == pytest.approx((40 / 50 + 50 / 60) / 2)
+    assert met.fw_iou == pytest.approx(0.5 * 40 / 50 + 0.5 * 50 / 60)
+
+
+def test_a_few_training_steps_lower_the_loss_and_the_checkpoint_round_trips(bare_recording, tmp_path):
+    out = tmp_path / "ds"
+    assert cli_main(["label", str(bare_recording), "-o", str(out), "--size", "64"]) == 0
+    data = load_dataset(out)
+    torch.set_num_threads(1)
+    res = train(data, tmp_path / "m.pt", steps=16, batch=4, lr=3e-3, progress=False)
+    assert np.mean(res.losses[-4:]) < np.mean(res.losses[:4])
+    model, meta = load_checkpoint(tmp_path / "m.pt")
+    assert meta["arch"] == "light" and meta["input_size"] == 64 and meta["info"]["steps"] == 16
+    assert cli_main(["eval", str(tmp_path / "m.pt"), str(out), "--device", "cpu"]) == 0
+
+
+def test_both_architectures_give_full_resolution_logits_and_folding_keeps_them():
+    x = torch.rand(1, 3, 64, 64) * 255
+    for arch in ("light", "fpn_resnet50"):
+        net = HandSegNet(arch)
+        net.eval()
+        with torch.inference_mode():
+            y = net(x)
+            assert y.shape == (1, 1, 64, 64)
+            assert torch.allclose(fold_batchnorm(net)(x), y, atol=1e-4)
+
+
+def test_checkpoint_errors_say_what_to_do(tmp_path):
+    from common.errors import HandoverError
+
+    with pytest.raises(HandoverError, match="train one"):
+        load_checkpoint(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(HandoverError, match="not a readable"):
+        load_checkpoint(tmp_path / "junk.pt")
+    save_checkpoint(tmp_path / "ok.pt", HandSegNet("light"), 160, {})
+    assert load_checkpoint(tmp_path / "ok.pt")[1]["input_size"] == 160
