@@ -1,0 +1,321 @@
+"""RMPflow for the Panda: the reactive policy behind `track_pose` and `home` (Ratliff et al. 2018;
+Cheng et al. 2018).
+
+Each leaf is a Riemannian motion policy (a, M) on a task space x = phi(q): a desired acceleration
+and a metric saying how much that leaf matters in which directions. Leaves are pulled back to the
+joints and resolved there:
+
+    f = sum_i J_i^T M_i (a_i - Jdot_i qdot),   M = sum_i J_i^T M_i J_i,   qddot = M^+ f.
+
+Leaves (parameters and their meaning in `RmpConfig`, starting values from RMP2's Franka config):
+- target attractor on the tcp position: a = g d / (|d| + s) - k xdot, metric heavier near the target;
+- two axis attractors (hand z = approach, hand y = finger axis) for the orientation;
+- collision avoidance for each control sphere against its nearest obstacle point (the hand points
+  of MotionCommand.obstacles) and against the table plane: a 1-D distance leaf
+  a = g exp(-d/l) - (approach damping), metric (1 - d/r)^2 / d inside r, zero beyond;
+- joint-limit barriers and a joint-velocity cap, in joint space;
+- c-space damping and a weak posture spring toward home (resolves the arm's redundancy).
+
+Approximations (for speed; one tick with 500 obstacle points stays well under a millisecond):
+- Jdot qdot is neglected for every leaf (the curvature terms); at the speeds of a handover the
+  velocity-dependent part they carry is small against the damping terms, and the last stage
+  (ruckig) bounds what the resulting acceleration can do anyway;
+- each control sphere sees only its nearest obstacle point (not every point within range);
+- the control spheres are a coarse set (about 20) along the capsules of panda.xml, not the
+  full collision model; obstacle clouds over `max_obstacle_points` are strided down.
+
+Pure numpy over common/robot kinematics (pinocchio placements of the joints and frames); knows
+nothing of the bus. `RmpFlow.evaluate(q, qdot, target, obstacles)` is one tick.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from common.robot.kinematics import PANDA_XML, PandaKinematics
+from common.robot.limits import PANDA, JointLimits
+from services.control.config import RmpConfig
+
+__all__ = ["ControlSpheres", "control_spheres", "PoseTarget", "RmpResult", "RmpFlow"]
+
+
+@dataclass(frozen=True, eq=False)
+class ControlSpheres:
+    """Spheres fixed on the arm's frames: frame name, centre in that frame (S, 3), radius (S,)."""
+
+    frames: tuple[str, ...]
+    centres: np.ndarray
+    radii: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+
+def control_spheres(kind: str = "coarse", mjcf_path=PANDA_XML) -> ControlSpheres:
+    """Spheres along the collision capsules of panda.xml (links 3..7) plus the hand.
+
+    coarse: each capsule as spheres spaced about 1.5 radii apart along its axis; full: spaced
+    0.75 radii. link0..link2 are left out: they sit below the shoulder where neither the table
+    nor a person's hand can reach them without reaching the links above first.
+    """
+    spacing = {"coarse": 1.5, "full": 0.75}.get(kind)
+    if spacing is None:
+        raise ValueError(f"sphere set must be 'coarse' or 'full', not {kind!r}")
+    root = ET.parse(str(mjcf_path)).getroot()
+    frames: list[str] = []
+    centres: list[np.ndarray] = []
+    radii: list[float] = []
+    for body in root.iter("body"):
+        name = body.get("name", "")
+        if name not in ("link3", "link4", "link5", "link6", "link7"):
+            continue
+        for geom in body.findall("geom"):
+            if geom.get("class") != "collision" or geom.get("fromto") is None:
+                continue
+            ft = np.array([float(v) for v in geom.get("fromto").split()])
+            r = float(geom.get("size").split()[0])
+            a, b = ft[:3], ft[3:]
+            n = max(2, int(np.ceil(np.linalg.norm(b - a) / (spacing * r))) + 1)
+            for t in np.linspace(0.0, 1.0, n):
+                frames.append(name)
+                centres.append(a + t * (b - a))
+                radii.append(r)
+    # Hand: the palm box (0.03 x 0.1 x 0.0292 half sizes at z = 0.0292) as three spheres across
+    # its long side, and one sphere per finger at the pads. Frame "hand".
+    for y in (-0.07, 0.0, 0.07):
+        frames.append("hand")
+        centres.append(np.array([0.0, y, 0.03]))
+        radii.append(0.035)
+    for y in (-0.045, 0.045):
+        frames.append("hand")
+        centres.append(np.array([0.0, y, 0.085]))
+        radii.append(0.015)
+    return ControlSpheres(tuple(frames), np.array(centres), np.array(radii))
+
+
+@dataclass(frozen=True)
+class PoseTarget:
+    """Where the tcp should go: position (3,) and, optionally, rotation (3, 3) of the tcp/hand."""
+
+    position: np.ndarray
+    rotation: np.ndarray | None = None
+
+    @classmethod
+    def from_hand_pose(cls, T_hand: np.ndarray, hand_to_tcp: np.ndarray) -> "PoseTarget":
+        """Target for the tcp from a hand-frame pose (4, 4) in base (MotionCommand.target)."""
+        T = T_hand @ hand_to_tcp
+        return cls(T[:3, 3].copy(), T[:3, :3].copy())
+
+
+@dataclass(frozen=True)
+class RmpResult:
+    """One RMPflow tick: joint acceleration and what the leaves saw."""
+
+    qdd: np.ndarray
+    tcp_position: np.ndarray
+    position_error: float
+    rotation_error: float  # rad, between tcp and target orientation (0 without a rotation target)
+    min_clearance: float  # m, smallest sphere-to-obstacle/table distance (inf when none)
+    nearest_sphere: int
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+class RmpFlow:
+    """The RMPflow tree of the Panda; one instance per thread (holds pinocchio data)."""
+
+    def __init__(self, cfg: RmpConfig | None = None, limits: JointLimits = PANDA,
+                 kin: PandaKinematics | None = None, spheres: ControlSpheres | None = None,
+                 posture: np.ndarray | None = None):
+        self.cfg = cfg or RmpConfig()
+        self.limits = limits
+        self.kin = kin or PandaKinematics(limits=limits)
+        self.spheres = spheres or control_spheres(self.cfg.spheres)
+        self.posture = np.array(limits.q_home if posture is None else posture, dtype=np.float64)
+        # per-joint bound on the resolved acceleration (the caller may lower it to what its
+        # interpolator plans with)
+        self.acc_limit = np.array(limits.a_max, dtype=np.float64)
+        model = self.kin.model
+        self._model = model
+        self._data = model.createData()
+        self._sphere_frame_ids = np.array([model.getFrameId(f) for f in self.spheres.frames])
+        self._unique_frames = np.unique(self._sphere_frame_ids)
+        self._frame_slot = np.searchsorted(self._unique_frames, self._sphere_frame_ids)
+        # joints 1..k move a point on a frame whose parent joint is k
+        parent = np.array([model.frames[int(f)].parentJoint for f in self._sphere_frame_ids])
+        self._mask = (np.arange(1, 8)[None, :] <= parent[:, None]).astype(np.float64)  # (S, 7)
+        self._tcp_id = model.getFrameId("tcp")
+        self._hand_id = model.getFrameId("hand")
+        T_hand = self.kin.fk(limits.q_home, "hand")
+        T_tcp = self.kin.fk(limits.q_home, "tcp")
+        self.hand_to_tcp = np.linalg.inv(T_hand) @ T_tcp
+
+    # ------------------------------------------------------------------ kinematics of one tick
+
+    def _placements(self, q: np.ndarray):
+        pin.forwardKinematics(self._model, self._data, q)
+        oMi = self._data.oMi
+        Z = np.array([oMi[j].rotation[:, 2] for j in range(1, 8)])  # joint axes (7, 3)
+        O = np.array([oMi[j].translation for j in range(1, 8)])  # joint origins (7, 3)
+        frames = {}
+        for fid in list(self._unique_frames) + [self._tcp_id]:
+            M = pin.updateFramePlacement(self._model, self._data, int(fid))
+            frames[int(fid)] = (M.rotation.copy(), M.translation.copy())
+        return Z, O, frames
+
+    @staticmethod
+    def _point_jacobians(Z: np.ndarray, O: np.ndarray, P: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Linear Jacobians (S, 3, 7) of points P (S, 3): column j is z_j x (p - o_j) where j moves p."""
+        D = P[:, None, :] - O[None, :, :]  # (S, 7, 3)
+        Zb = Z[None, :, :]
+        C = np.empty_like(D)
+        C[..., 0] = Zb[..., 1] * D[..., 2] - Zb[..., 2] * D[..., 1]
+        C[..., 1] = Zb[..., 2] * D[..., 0] - Zb[..., 0] * D[..., 2]
+        C[..., 2] = Zb[..., 0] * D[..., 1] - Zb[..., 1] * D[..., 0]
+        C *= mask[:, :, None]
+        return C.transpose(0, 2, 1)
+
+    def sphere_centres(self, q: np.ndarray) -> np.ndarray:
+        """Centres (S, 3) of the control spheres in base at q (for tests and tools)."""
+        _, _, frames = self._placements(np.asarray(q, dtype=np.float64))
+        return self._centres(frames)
+
+    def _centres(self, frames) -> np.ndarray:
+        Rs = np.array([frames[int(f)][0] for f in self._unique_frames])
+        ps = np.array([frames[int(f)][1] for f in self._unique_frames])
+        slot = self._frame_slot
+        return (Rs[slot] * self.spheres.centres[:, None, :]).sum(2) + ps[slot]
+
+    # ------------------------------------------------------------------ the tick
+
+    def evaluate(self, q: np.ndarray, qd: np.ndarray, target: PoseTarget | None,
+                 obstacles: np.ndarray | None = None) -> RmpResult:
+        """Resolved joint acceleration (7,) at (q, qd) for a tcp target and obstacle points (N, 3)."""
+        cfg = self.cfg
+        q = np.asarray(q, dtype=np.float64)
+        qd = np.asarray(qd, dtype=np.float64)
+        Z, O, frames = self._placements(q)
+        M = np.zeros((7, 7))
+        f = np.zeros(7)
+
+        R_tcp, p_tcp = frames[self._tcp_id]
+        pos_err = 0.0
+        rot_err = 0.0
+        if target is not None:
+            J_tcp = self._point_jacobians(Z, O, p_tcp[None], np.ones((1, 7)))[0]  # (3, 7)
+            # --- position attractor
+            d = np.asarray(target.position, dtype=np.float64) - p_tcp
+            dist = float(np.linalg.norm(d))
+            pos_err = dist
+            xd = J_tcp @ qd
+            a = cfg.target_gain * d / (dist + cfg.target_softness) - cfg.target_damping * xd
+            w = cfg.target_metric_far + cfg.target_metric_near * np.exp(-dist * dist / (2 * cfg.target_metric_radius ** 2))
+            M += w * (J_tcp.T @ J_tcp)
+            f += w * (J_tcp.T @ a)
+            # --- orientation: attractors on the z and y axes of the tcp
+            if target.rotation is not None and cfg.axis_metric > 0:
+                Jw = Z.T  # angular Jacobian (3, 7): every joint moves the tcp
+                R_t = np.asarray(target.rotation, dtype=np.float64)
+                cosang = (np.trace(R_t.T @ R_tcp) - 1.0) / 2.0
+                rot_err = float(np.arccos(np.clip(cosang, -1.0, 1.0)))
+                for k in (2, 1):
+                    x = R_tcp[:, k]
+                    # d(R e_k)/dt = w x (R e_k): rows of the cross product of Jw's columns with x
+                    Jx = np.array([
+                        Jw[1] * x[2] - Jw[2] * x[1],
+                        Jw[2] * x[0] - Jw[0] * x[2],
+                        Jw[0] * x[1] - Jw[1] * x[0],
+                    ])
+                    e = R_t[:, k] - x
+                    en = float(np.linalg.norm(e))
+                    a = cfg.axis_gain * e / (en + cfg.axis_softness) - cfg.axis_damping * (Jx @ qd)
+                    M += cfg.axis_metric * (Jx.T @ Jx)
+                    f += cfg.axis_metric * (Jx.T @ a)
+
+        # --- collision avoidance: nearest obstacle point and the table, per sphere
+        min_clear = np.inf
+        nearest = -1
+        have_obs = obstacles is not None and len(obstacles) > 0
+        if (have_obs or cfg.table_enabled) and cfg.collision_metric > 0:
+            C = self._centres(frames)
+            Js = self._point_jacobians(Z, O, C, self._mask)  # (S, 3, 7)
+            r = self.spheres.radii
+            dists = []
+            jacs = []
+            if have_obs:
+                P = np.asarray(obstacles, dtype=np.float64)
+                if len(P) > cfg.max_obstacle_points:
+                    P = P[:: int(np.ceil(len(P) / cfg.max_obstacle_points))]
+                # |c - p|^2 = |c|^2 - 2 c.p + |p|^2 as one GEMM: far cheaper than (S, N, 3) diffs
+                d2 = (C * C).sum(1)[:, None] - 2.0 * (C @ P.T) + (P * P).sum(1)[None, :]
+                idx = np.argmin(d2, axis=1)
+                diff = C - P[idx]
+                centre_d = np.sqrt((diff * diff).sum(1))
+                n = diff / np.maximum(centre_d, 1e-9)[:, None]
+                dists.append(centre_d - r)
+                jacs.append((n[:, :, None] * Js).sum(1))
+            if cfg.table_enabled:
+                dists.append(C[:, 2] - r - cfg.table_height)
+                jacs.append(Js[:, 2, :])
+            x = np.concatenate(dists)
+            J = np.concatenate(jacs, axis=0)  # (L, 7)
+            xd = J @ qd
+            k = int(np.argmin(x))
+            min_clear = float(x[k])
+            nearest = k % len(C)
+            active = x < cfg.collision_radius
+            if np.any(active):
+                x, J, xd = x[active], J[active], xd[active]
+                xc = np.maximum(x, 0.005)
+                approach = np.minimum(xd, 0.0)
+                a = (cfg.collision_gain * np.exp(-np.maximum(x, 0.0) / cfg.collision_length)
+                     - cfg.collision_damping * approach * np.exp(-np.maximum(x, 0.0) / cfg.collision_damping_length))
+                w = cfg.collision_metric * (1.0 - x / cfg.collision_radius) ** 2 / xc
+                w *= 0.25 + 0.75 * _sigmoid(-xd / 0.05)  # weigh approaching more than leaving
+                M += (J.T * w) @ J
+                f += J.T @ (w * a)
+
+        # --- joint limits (barrier per side) and velocity cap, diagonal in joint space
+        lim = self.limits
+        lo = q - lim.q_min - cfg.joint_limit_buffer
+        hi = lim.q_max - q - cfg.joint_limit_buffer
+        ell = cfg.joint_limit_length
+        toward_lo = _sigmoid(-qd / 0.1)
+        toward_hi = _sigmoid(qd / 0.1)
+        e_lo = np.exp(np.minimum(-lo / ell, 10.0))  # capped: beyond the buffer it saturates
+        e_hi = np.exp(np.minimum(-hi / ell, 10.0))
+        w_lo = cfg.joint_limit_metric * e_lo * toward_lo
+        w_hi = cfg.joint_limit_metric * e_hi * toward_hi
+        a_lo = cfg.joint_limit_gain * e_lo - cfg.joint_limit_damping * np.minimum(qd, 0.0)
+        a_hi = -cfg.joint_limit_gain * e_hi - cfg.joint_limit_damping * np.maximum(qd, 0.0)
+        diag = w_lo + w_hi
+        f += w_lo * a_lo + w_hi * a_hi
+        s = np.abs(qd) / cfg.velocity_cap
+        w_v = cfg.velocity_metric * np.minimum(np.maximum((s - 0.8) / 0.2, 0.0), 1.0) ** 2
+        a_v = -cfg.velocity_gain * np.sign(qd) * np.maximum(np.abs(qd) - 0.8 * cfg.velocity_cap, 0.0)
+        diag = diag + w_v
+        f += w_v * a_v
+        # --- c-space damping and posture
+        w_d = cfg.damping_metric + cfg.damping_metric_speed * float(np.linalg.norm(qd))
+        f += w_d * (-cfg.damping_gain * qd)
+        f += cfg.posture_metric * (cfg.posture_gain * (self.posture - q) - cfg.posture_damping * qd)
+        diag = diag + w_d + cfg.posture_metric + cfg.regularisation
+        M[np.diag_indices(7)] += diag
+
+        qdd = np.linalg.solve(M, f)
+        # Scale the whole vector into the acceleration bound: clipping joint by joint would turn
+        # the resolved acceleration and send the tcp sideways (and the null space spinning).
+        bound = np.minimum(cfg.max_joint_acceleration, self.acc_limit)
+        over = float(np.max(np.abs(qdd) / bound))
+        if over > 1.0:
+            qdd = qdd / over
+        return RmpResult(qdd, p_tcp.copy(), pos_err, rot_err, min_clear, nearest)
+
+    def tcp_pose(self, q: np.ndarray) -> np.ndarray:
+        return self.kin.fk(np.asarray(q, dtype=np.float64), "tcp")
