@@ -62,14 +62,17 @@ SERVICE_IDENTITIES = tuple(PLACEMENT)
 
 # Key suffix (under handover/<cell>/) -> identities allowed to put it. Keys not listed cannot be
 # put by anyone. The sim owns camera/** as the stand-in camera; no real deployment issues a sim
-# certificate to any machine. With a real Franka the robot driver is the control process
-# (DESIGN): give that deployment's control service the robot-driver identity's rights here.
+# certificate to any machine. With a real Franka the robot driver is the control process itself
+# (DESIGN: libfranka's 1 kHz loop stays in it), which then publishes robot/state: that control
+# runs with the robot-driver identity (realtime/robot-driver.json5, see deploy/systemd), so
+# robot-driver may also put control/status; it still cannot put robot/command, which a driver
+# in the same process as control never sends over the bus.
 OWNERS: dict[str, tuple[str, ...]] = {
     "planner/command": ("planner",),
     "planner/status": ("planner",),
     "robot/command": ("control",),
     "robot/gripper": ("control",),
-    "control/status": ("control",),
+    "control/status": ("control", "robot-driver"),
     "robot/state": ("robot-driver", "sim"),
     "camera/**": ("perception", "grasping", "sim"),
     "perception/**": ("perception", "grasping"),

@@ -28,7 +28,7 @@ EXPECTED = {
     "planner/status": {"planner"},
     "robot/command": {"control"},
     "robot/gripper": {"control"},
-    "control/status": {"control"},
+    "control/status": {"control", "robot-driver"},
     "robot/state": {"robot-driver", "sim"},
     "camera/rgbd": CAMERA_SOURCES,
     "camera/body": CAMERA_SOURCES,

@@ -82,7 +82,7 @@ def _put_rules(machine: str) -> dict[str, list[str]]:
     ("planner/command", {"planner"}),
     ("robot/command", {"control"}),
     ("robot/gripper", {"control"}),
-    ("control/status", {"control"}),
+    ("control/status", {"control", "robot-driver"}),
     ("robot/state", {"robot-driver", "sim"}),
     ("clock", {"sim"}),
     ("control/estop", {"operator"}),
