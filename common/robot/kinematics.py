@@ -24,6 +24,7 @@ A PandaKinematics holds pinocchio Data: use one instance per thread.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -82,8 +83,45 @@ def _combine(cols: tuple[np.ndarray, ...], plan: _Plan) -> np.ndarray | None:
     return out
 
 
-def _add(a: np.ndarray, b: np.ndarray | None) -> np.ndarray:
-    return a if b is None else a + b
+def _combine_into(cols: tuple[np.ndarray, ...], plan: _Plan, out: np.ndarray,
+                  base: np.ndarray | None = None) -> None:
+    """out = base + sum_k w_k cols[k] (base optional), with as few numpy calls as possible."""
+    if not plan:
+        if base is None:
+            out[...] = 0.0
+        else:
+            out[...] = base
+        return
+    (k0, w0), rest = plan[0], plan[1:]
+    if base is None:
+        if w0 == 1.0:
+            out[...] = cols[k0]
+        elif w0 == -1.0:
+            np.negative(cols[k0], out=out)
+        else:
+            np.multiply(cols[k0], w0, out=out)
+    else:
+        if w0 == 1.0:
+            np.add(base, cols[k0], out=out)
+        elif w0 == -1.0:
+            np.subtract(base, cols[k0], out=out)
+        else:
+            np.add(base, cols[k0] * w0, out=out)
+    for k, wk in rest:
+        if wk == 1.0:
+            out += cols[k]
+        elif wk == -1.0:
+            out -= cols[k]
+        else:
+            out += cols[k] * wk
+
+
+class SoAChain(NamedTuple):
+    """Joint frames of a batch: R[column, component, joint, n] (3, 3, J+1, N) and origins
+    P[component, joint, n] (3, J+1, N); joint 0 is the base. Read-only for callers."""
+
+    R: np.ndarray
+    P: np.ndarray
 
 
 class PandaKinematics:
@@ -158,55 +196,65 @@ class PandaKinematics:
 
     # ----------------------------------------------------------------------------- batches
 
-    def chain_soa(self, Q: np.ndarray, last: int = 7) -> list[tuple[np.ndarray, ...]]:
-        """Frames of joints 0 (base) .. last for Q (N, 7), as columns: [(x, y, z, p)], each (3, N).
+    def chain_soa(self, Q: np.ndarray, last: int = 7) -> SoAChain:
+        """Frames of joints 0 (base) .. last for configurations Q (N, 7): the batch core.
 
-        The batch core. Arrays are "structure of arrays" (the batch on the last axis) and the
-        constant joint placements enter through their non-zero entries only (Franka's are signed
-        permutations), because on small batches numpy's cost is the number of calls, not the
-        arithmetic: stacked (N, 3, 3) matmuls cost ~10x more here than these column updates.
-        Returned arrays may alias each other: treat them as read-only.
+        Arrays are "structure of arrays" (the batch on the last axis) and the constant joint
+        placements enter through their non-zero entries only (Franka's are signed permutations),
+        because on small batches numpy's cost is the number of calls, not the arithmetic: a
+        stacked (N, 3, 3) matmul, or even an np.stack, costs several times one of these column
+        updates. See SoAChain for the layout.
         """
-        Qt = np.ascontiguousarray(_as_batch(Q)[:, :last].T)
+        return self.chain_soa_t(np.ascontiguousarray(_as_batch(Q)[:, :last].T), last)
+
+    def chain_soa_t(self, Qt: np.ndarray, last: int = 7) -> SoAChain:
+        """chain_soa for configurations already laid out as (7, N) (or (last, N))."""
         n = Qt.shape[1]
-        c = np.cos(Qt)
-        s = np.sin(Qt)
-        eye = np.zeros((3, 3, n))
-        eye[0, 0] = eye[1, 1] = eye[2, 2] = 1.0
-        x, y, z, p = eye[0], eye[1], eye[2], np.zeros((3, n))
-        frames = [(x, y, z, p)]
+        c = np.cos(Qt[:last])
+        s = np.sin(Qt[:last])
+        R = np.empty((3, 3, last + 1, n))
+        P = np.empty((3, last + 1, n))
+        R[:, :, 0] = np.eye(3)[:, :, None]
+        P[:, 0] = 0.0
         for i in range(last):
             plan_t, plan_x, plan_y, plan_z = self._joint_plans[i]
-            cols = (x, y, z)
-            p = _add(p, _combine(cols, plan_t))
+            cols = (R[0, :, i], R[1, :, i], R[2, :, i])
+            _combine_into(cols, plan_t, P[:, i + 1], base=P[:, i])
+            _combine_into(cols, plan_z, R[2, :, i + 1])
             xa = _combine(cols, plan_x)
             ya = _combine(cols, plan_y)
-            z = _combine(cols, plan_z)
             # Columns of (R A) RotZ(q): only x and y mix.
-            x = xa * c[i] + ya * s[i]
-            y = ya * c[i] - xa * s[i]
-            frames.append((x, y, z, p))
-        return frames
+            x, y = R[0, :, i + 1], R[1, :, i + 1]
+            np.multiply(xa, c[i], out=x)
+            x += ya * s[i]
+            np.multiply(ya, c[i], out=y)
+            y -= xa * s[i]
+        return SoAChain(R, P)
 
-    def frame_soa(self, frames: list[tuple[np.ndarray, ...]], frame: str) -> tuple[np.ndarray, ...]:
-        """Columns (x, y, z, p), each (3, N), of a named frame from chain_soa's output."""
-        x, y, z, p = frames[self._frame_joint[frame]]
-        cols = (x, y, z)
+    def frame_soa(self, chain: SoAChain, frame: str) -> tuple[np.ndarray, np.ndarray]:
+        """Rotation (3 columns, 3, N) and origin (3, N) of a named frame from a chain."""
+        j = self._frame_joint[frame]
+        R = chain.R[:, :, j]
+        cols = (R[0], R[1], R[2])
         plan_x, plan_y, plan_z, plan_t = self._frame_plans[frame]
-        # A rotation's columns are never zero, so _combine returns arrays here.
-        return (_combine(cols, plan_x), _combine(cols, plan_y), _combine(cols, plan_z),
-                _add(p, _combine(cols, plan_t)))
+        n = R.shape[-1]
+        Rf = np.empty((3, 3, n))
+        _combine_into(cols, plan_x, Rf[0])
+        _combine_into(cols, plan_y, Rf[1])
+        _combine_into(cols, plan_z, Rf[2])
+        pf = np.empty((3, n))
+        _combine_into(cols, plan_t, pf, base=chain.P[:, j])
+        return Rf, pf
 
-    def jacobian_soa(self, frames: list[tuple[np.ndarray, ...]], frame: str,
-                     origin: np.ndarray) -> np.ndarray:
+    def jacobian_soa(self, chain: SoAChain, frame: str, origin: np.ndarray) -> np.ndarray:
         """LOCAL_WORLD_ALIGNED Jacobian (6, 7, N) of a point `origin` (3, N) moving with `frame`."""
         j = self._frame_joint[frame]
         n = origin.shape[1]
-        J = np.zeros((6, 7, n))
+        J = np.zeros((6, 7, n)) if j < 7 else np.empty((6, 7, n))
         if j == 0:
             return J
-        Z = np.stack([f[2] for f in frames[1:j + 1]], axis=1)  # joint axes (3, j, N)
-        D = origin[:, None, :] - np.stack([f[3] for f in frames[1:j + 1]], axis=1)
+        Z = chain.R[2, :, 1:j + 1]  # joint axes (3, j, N)
+        D = origin[:, None, :] - chain.P[:, 1:j + 1]
         J[0, :j] = Z[1] * D[2] - Z[2] * D[1]
         J[1, :j] = Z[2] * D[0] - Z[0] * D[2]
         J[2, :j] = Z[0] * D[1] - Z[1] * D[0]
@@ -214,12 +262,10 @@ class PandaKinematics:
         return J
 
     @staticmethod
-    def _homogeneous(x: np.ndarray, y: np.ndarray, z: np.ndarray, p: np.ndarray) -> np.ndarray:
+    def _homogeneous(R: np.ndarray, p: np.ndarray) -> np.ndarray:
         n = p.shape[1]
         T = np.zeros((n, 4, 4))
-        T[:, :3, 0] = x.T
-        T[:, :3, 1] = y.T
-        T[:, :3, 2] = z.T
+        T[:, :3, :3] = R.transpose(2, 1, 0)  # R[column, component, n] -> T[n, component, column]
         T[:, :3, 3] = p.T
         T[:, 3, 3] = 1.0
         return T
@@ -227,8 +273,8 @@ class PandaKinematics:
     def fk_batch(self, Q: np.ndarray, frame: str = "tcp") -> np.ndarray:
         """Poses (N, 4, 4) of `frame` for configurations Q (N, 7)."""
         self._frame_id(frame)
-        frames = self.chain_soa(Q, self._frame_joint[frame])
-        return self._homogeneous(*self.frame_soa(frames, frame))
+        chain = self.chain_soa(Q, self._frame_joint[frame])
+        return self._homogeneous(*self.frame_soa(chain, frame))
 
     def fk_all_batch(self, Q: np.ndarray, frames: tuple[str, ...] | None = None) -> np.ndarray:
         """Poses (N, F, 4, 4) of `frames` (default: all of frame_names, in that order)."""
@@ -242,9 +288,9 @@ class PandaKinematics:
         """Poses (N, 4, 4) and LOCAL_WORLD_ALIGNED Jacobians (N, 6, 7) of `frame`, one chain pass."""
         self._frame_id(frame)
         chain = self.chain_soa(Q, self._frame_joint[frame])
-        x, y, z, p = self.frame_soa(chain, frame)
+        R, p = self.frame_soa(chain, frame)
         J = self.jacobian_soa(chain, frame, p)
-        return self._homogeneous(x, y, z, p), np.ascontiguousarray(J.transpose(2, 0, 1))
+        return self._homogeneous(R, p), np.ascontiguousarray(J.transpose(2, 0, 1))
 
     def jacobian_batch(self, Q: np.ndarray, frame: str = "tcp") -> np.ndarray:
         """LOCAL_WORLD_ALIGNED Jacobians (N, 6, 7) of `frame` for Q (N, 7)."""
