@@ -64,6 +64,9 @@ class RmpConfig(_Cfg):
     posture_gain: float = Field(default=4.0, ge=0, description="posture spring (1/s^2) toward the posture configuration (redundancy resolution)")
     posture_damping: float = Field(default=4.0, ge=0, description="posture damping (1/s)")
     posture_metric: float = Field(default=0.05, ge=0, description="posture metric weight (small: only resolves the null space)")
+    home_posture_metric: float = Field(default=5.0, ge=0, description="posture metric in `home` mode, where the configuration itself is the goal")
+    home_posture_gain: float = Field(default=16.0, ge=0, description="posture spring (1/s^2) in `home` mode")
+    home_posture_damping: float = Field(default=8.0, ge=0, description="posture damping (1/s) in `home` mode (critically damped with 16)")
     regularisation: float = Field(default=1e-6, ge=0, description="added to the resolved metric before solving")
     max_joint_acceleration: float = Field(default=30.0, gt=0, description="bound (rad/s^2) on the resolved acceleration; the vector is scaled down uniformly to it and to the planning limits")
     spheres: Literal["coarse", "full"] = Field(default="coarse", description="collision spheres: a coarse subset (fast) or all of SphereModel's")
@@ -76,6 +79,7 @@ class InterpConfig(_Cfg):
     acceleration_scale: float = Field(default=0.9, gt=0, le=1.0, description="fraction of the acceleration limit")
     jerk_scale: float = Field(default=0.9, gt=0, le=1.0, description="fraction of the jerk limit")
     position_margin: float = Field(default=0.01, ge=0, description="distance (rad) kept from each joint limit")
+    path_speed_scale: float = Field(default=0.5, gt=0, le=1.0, description="follow_path: nominal joint speed, fraction of the scaled velocity limit")
 
 
 class SafetyConfig(_Cfg):

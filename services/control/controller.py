@@ -108,6 +108,7 @@ class Controller:
         self.measured = _Measured()
         self._ref: _Track | _Follow | _Brake = _Brake("start")
         self._cmd: m.MotionCommand | None = None
+        self._pending: m.MotionCommand | None = None
         self._target: PoseTarget | None = None
         self._obstacles: np.ndarray | None = None
         self._path_key: bytes | None = None
@@ -136,7 +137,10 @@ class Controller:
         resumed = was_stopped and self.safety.stop is None
         self._cmd = cmd
         self._obstacles = None if cmd.obstacles is None else np.asarray(cmd.obstacles, dtype=np.float64)
-        self._enter(cmd, resumed)
+        if self.interp.initialised:
+            self._enter(cmd, resumed)
+        else:
+            self._pending = cmd  # nothing to plan from before the first robot state
         if cmd.gripper != "keep" and cmd.gripper != self._gripper_action and cmd.mode != "grasp_line":
             self._gripper_action = cmd.gripper
             if cmd.gripper == "open":
@@ -192,7 +196,8 @@ class Controller:
                 # stop must not run back to its first point.
                 k = int(np.argmin(np.max(np.abs(path - self.interp.q), axis=1)))
                 try:
-                    chain = plan_through(path[k:], self.interp.lim, start=self.interp.setpoint)
+                    chain = plan_through(path[k:], self.interp.lim, start=self.interp.setpoint,
+                                         speed_scale=self.cfg.interp.path_speed_scale)
                 except ValueError as exc:
                     self._set_mode("follow_path", "failed")
                     self._ref = _Brake(str(exc))
@@ -231,6 +236,9 @@ class Controller:
         ms = self.measured
         if not self.interp.initialised:
             return
+        if self._pending is not None:
+            cmd, self._pending = self._pending, None
+            self._enter(cmd, True)
         tcp = self.kin.fk(ms.q, "tcp")[:3, 3] if ms.valid else None
         track_err = float(np.max(np.abs(ms.q - self.interp.q))) if ms.valid else 0.0
         stop = self.safety.check(now_ns, tcp, track_err)
@@ -238,14 +246,14 @@ class Controller:
             if not isinstance(self._ref, _Brake) or self._ref.why != stop.code:
                 log.warning("stopping: %s", stop.detail)
             self._ref = _Brake(stop.code)
-            self._maybe_resync()
+            self._maybe_resync(now_ns)
             return
         mode = self.mode
         if mode in ("track_pose", "home"):
             self._rmp_tick()
         elif mode == "hold":
             self._ref = _Brake("hold")
-            self._maybe_resync()
+            self._maybe_resync(now_ns)
         elif mode == "follow_path":
             if isinstance(self._ref, _Follow) and self.t - self._ref.t0 >= self._ref.chain.duration:
                 self.phase = "done"
@@ -254,11 +262,13 @@ class Controller:
         else:
             self._ref = _Brake("idle")
 
-    def _maybe_resync(self) -> None:
+    def _maybe_resync(self, now_ns: int) -> None:
         # At standstill, follow the measured arm (a sim reset, someone moved it): commanding a
         # remembered position far from the real one would yank it there on the next motion.
+        # Only on a fresh state: a stale one is exactly where the arm no longer is.
         ms = self.measured
-        if (self.allow_resync and ms.valid and self.interp.at_rest()
+        fresh = ms.valid and now_ns - ms.stamp_ns <= self.cfg.safety.state_timeout_s * 1e9
+        if (self.allow_resync and fresh and self.interp.at_rest()
                 and float(np.max(np.abs(ms.q - self.interp.q))) > self.cfg.safety.resync_tolerance):
             self.interp.reset(ms.q)
 
@@ -271,7 +281,7 @@ class Controller:
         else:
             target = self._target
         q, dq = self.interp.q, self.interp.dq
-        res = self.rmp.evaluate(q, dq, target, self._obstacles)
+        res = self.rmp.evaluate(q, dq, target, self._obstacles, home=self.mode == "home")
         self.last_rmp = res
         # The velocity the RMP acceleration gives after one RMP period: ruckig follows it with
         # its own (jerk-limited) acceleration, reaching it within the period.
@@ -354,7 +364,7 @@ class Controller:
         """Fields of a ControlStatus (without header)."""
         stop = self.safety.stop
         at_rest = self.interp.at_rest(1e-4)
-        if stop is not None and stop.code == "estop":
+        if self.safety.estop_engaged:
             state = "estop"
         elif stop is not None:
             state = "stopped" if at_rest else "stopping"

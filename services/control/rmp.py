@@ -195,9 +195,17 @@ class RmpFlow:
     # ------------------------------------------------------------------ the tick
 
     def evaluate(self, q: np.ndarray, qd: np.ndarray, target: PoseTarget | None,
-                 obstacles: np.ndarray | None = None) -> RmpResult:
-        """Resolved joint acceleration (7,) at (q, qd) for a tcp target and obstacle points (N, 3)."""
+                 obstacles: np.ndarray | None = None, home: bool = False) -> RmpResult:
+        """Resolved joint acceleration (7,) at (q, qd) for a tcp target and obstacle points (N, 3).
+
+        home=True makes the posture leaf a primary task (`home_posture_*`): going home means
+        reaching the home configuration, not only its tcp pose.
+        """
         cfg = self.cfg
+        if home:
+            p_metric, p_gain, p_damp = cfg.home_posture_metric, cfg.home_posture_gain, cfg.home_posture_damping
+        else:
+            p_metric, p_gain, p_damp = cfg.posture_metric, cfg.posture_gain, cfg.posture_damping
         q = np.asarray(q, dtype=np.float64)
         qd = np.asarray(qd, dtype=np.float64)
         Z, O, frames = self._placements(q)
@@ -304,8 +312,8 @@ class RmpFlow:
         # --- c-space damping and posture
         w_d = cfg.damping_metric + cfg.damping_metric_speed * float(np.linalg.norm(qd))
         f += w_d * (-cfg.damping_gain * qd)
-        f += cfg.posture_metric * (cfg.posture_gain * (self.posture - q) - cfg.posture_damping * qd)
-        diag = diag + w_d + cfg.posture_metric + cfg.regularisation
+        f += p_metric * (p_gain * (self.posture - q) - p_damp * qd)
+        diag = diag + w_d + p_metric + cfg.regularisation
         M[np.diag_indices(7)] += diag
 
         qdd = np.linalg.solve(M, f)

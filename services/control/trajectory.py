@@ -272,6 +272,11 @@ def plan_through(
     if start is None:
         start = Setpoint(P[0].copy(), np.zeros(7), np.zeros(7))
         P = P[1:] if len(P) > 1 else P
+    # Points on top of the previous one would ask ruckig to be there again at speed: it can only
+    # do that by backing off and returning, so they are dropped.
+    keep = np.linalg.norm(np.diff(np.vstack([start.q, P]), axis=0), axis=1) > 1e-9
+    keep[-1] = True
+    P = P[keep]
     v_nom = lim.v_max * float(np.clip(speed_scale, 1e-3, 1.0))
     # time to cover each leg at the nominal speed of its slowest joint
     legs = np.diff(np.vstack([start.q, P]), axis=0)
@@ -280,6 +285,27 @@ def plan_through(
     for k in range(len(P) - 1):
         vel[k] = (legs[k] + legs[k + 1]) / (leg_t[k] + leg_t[k + 1])
         vel[k] = np.clip(vel[k], -v_nom, v_nom)
+        vel[k][np.sign(legs[k]) * np.sign(legs[k + 1]) < 0] = 0.0  # a joint turning round stops there
+    # Each passing speed must be reachable from the previous one within its leg, and the next one
+    # (finally rest) reachable from it: v_k^2 <= v_prev^2 + 2 a d, per joint, both ways (half the
+    # acceleration limit, leaving room for the jerk ramps). Otherwise ruckig would have to back
+    # off for a run-up.
+    # The whole vector is scaled (not clipped per joint) so the joints keep the ratios of the
+    # path's direction and ruckig's time synchronisation does not have to slow some down.
+    a = 0.5 * lim.a_max
+
+    def _scale_into(v: np.ndarray, cap: np.ndarray) -> np.ndarray:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(np.abs(v) > 1e-12, cap / np.abs(v), np.inf)
+        return v * min(1.0, float(np.min(r)))
+
+    prev = np.abs(start.dq)
+    for k in range(len(P)):
+        vel[k] = _scale_into(vel[k], np.sqrt(prev ** 2 + 2 * a * np.abs(legs[k])))
+        prev = np.abs(vel[k])
+    vel[-1] = 0.0
+    for k in range(len(P) - 2, -1, -1):
+        vel[k] = _scale_into(vel[k], np.sqrt(vel[k + 1] ** 2 + 2 * a * np.abs(legs[k + 1])))
     planner = _Planner(lim)
     segments: list[Trajectory] = []
     q, dq, ddq = start.q, start.dq, start.ddq
