@@ -1,0 +1,452 @@
+"""The simulated cell: one MuJoCo world per episode (table, Panda, camera, giver, object, bin).
+
+Built with mujoco.MjSpec from parts owned elsewhere: the Panda of common/robot/panda.xml
+(attached with the prefix ``panda/``), the giver's hand and arm of services/sim/human.py and the
+objects of services/sim/objects.py. The sim service (services/sim/service.py) owns a `World`,
+advances it with `step_to(t)` at the requested real-time factor and publishes what it sees;
+tests, benches and dataset tools use it directly.
+
+Layout (all in the robot ``base`` frame, which is MuJoCo's world frame):
+- the robot base stands on the table top, which is the plane z = 0 (`TABLE_TOP_Z`); the table
+  spans x in [-0.30, 1.00], y in [-0.70, 0.70]; the floor is 0.75 m below;
+- the giver stands across the table (+x) and presents objects in the handover zone, about
+  0.5-0.7 m in front of the robot and 0.3-0.5 m above the table;
+- the camera (the paper's Azure Kinect) stands beside the robot on the -y side, about 0.9 m
+  from the handover zone, looking at it (config: camera.position / camera.look_at);
+- clutter scenarios put a bin on the table at `BIN_CENTER`, beside the handover zone on the
+  camera's far side, filled with objects, so their points crowd the hand in the camera's view.
+
+Physics: 1 ms steps (implicitfast integrator, elliptic friction cones: the pads must hold thin
+objects), control ticks of `control_dt` (2 ms) between which the giver's mocap pose, the weld
+and the driver's setpoints are updated and the judge looks at the contacts. The giver holds the
+object with a weld equality between ``human_palm`` and the object, switched off at release.
+
+Labels (GroundTruth segmentation): geoms of the giver (bodies named ``human*``) are 1, of the
+handed object 2, of the robot 3, everything else (table, bin, clutter) 0.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "1")
+
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common.errors import ConfigError  # noqa: E402
+from common.robot.limits import Q_HOME  # noqa: E402
+from services.sim import human as human_mod  # noqa: E402
+from services.sim import objects as objects_mod  # noqa: E402
+from services.sim.camera import camera_optical_pose, look_at_mj_rotation  # noqa: E402
+from services.sim.config import CameraConfig, DriverConfig, JudgeConfig  # noqa: E402
+from services.sim.judge import ContactSummary, Judge, JudgeEvent  # noqa: E402
+from services.sim.robot import PANDA_XML, SimRobot  # noqa: E402
+from services.sim.scenario import Scenario  # noqa: E402
+
+TABLE_TOP_Z = 0.0
+TABLE_X = (-0.30, 1.00)
+TABLE_Y = (-0.70, 0.70)
+FLOOR_Z = -0.75
+BIN_CENTER = (0.50, 0.42)
+BIN_SIZE = (0.32, 0.26, 0.12)  # outer x, y, height
+CAMERA_NAME = "kinect"
+LABEL_BG, LABEL_HAND, LABEL_OBJECT, LABEL_ROBOT = 0, 1, 2, 3
+FLAG_DARK, FLAG_SHINY = 1, 2
+
+
+def mat_to_quat(R: np.ndarray) -> np.ndarray:
+    """One rotation matrix -> wxyz quaternion (MuJoCo's routine: ~50x faster than the batched one)."""
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
+    return q
+
+
+def _quat_of(R: np.ndarray) -> list[float]:
+    return [float(v) for v in mat_to_quat(R)]
+
+
+@dataclass(frozen=True)
+class TruthSample:
+    object_pose: np.ndarray | None  # (4, 4) in base
+    palm_pose: np.ndarray  # (4, 4) in base
+
+
+class World:
+    """One episode of the cell: build from a scenario and a seed, then `step_to` times."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        seed: int = 0,
+        *,
+        object_override: str | None = None,
+        object_mass: float = 0.2,
+        timestep: float = 0.001,
+        control_dt: float = 0.002,
+        camera: CameraConfig | None = None,
+        driver: DriverConfig | None = None,
+        judge: JudgeConfig | None = None,
+    ):
+        self.scenario = scenario if object_override is None else scenario.with_object(object_override)
+        self.seed = int(seed)
+        self.camera_cfg = camera or CameraConfig()
+        self.timestep = float(timestep)
+        self.substeps = max(1, int(round(control_dt / timestep)))
+        self.control_dt = self.substeps * self.timestep
+        # Separate streams so that adding, say, clutter does not change the giver's motion.
+        root = np.random.SeedSequence([self.seed, 4])
+        s_hand, s_obj, s_clutter, s_script, s_misc = root.spawn(5)
+        self.rng_misc = np.random.default_rng(s_misc)
+
+        self.object_spec = self._resolve_object(self.scenario.object, object_mass)
+        spec = self._build_spec()
+        wb = spec.worldbody
+
+        # The giver.
+        self.hand_params = human_mod.HandParams.sample(np.random.default_rng(s_hand))
+        self.grip = self._choose_grip(np.random.default_rng(s_hand))
+        self.human = human_mod.add_human(spec, wb, self.hand_params, self.grip)
+        self.script = human_mod.GiverScript(self._giver_params(), np.random.default_rng(s_script))
+
+        # The handed object, welded to the palm.
+        self.object_handle = None
+        self.grip_pose = np.eye(4)
+        if self.object_spec is not None:
+            self.object_handle = objects_mod.add_object(spec, wb, self.object_spec, name="object",
+                                                        rng=np.random.default_rng(s_obj))
+            self.grip_pose = np.asarray(human_mod.object_grip_pose(self.grip, self.object_spec), float)
+            weld = spec.add_equality()
+            weld.type = mujoco.mjtEq.mjEQ_WELD
+            weld.objtype = mujoco.mjtObj.mjOBJ_BODY
+            weld.name = "giver_grip"
+            weld.name1 = "human_palm"
+            weld.name2 = self._object_body_name()
+            data = np.zeros(len(weld.data))
+            data[3:6] = self.grip_pose[:3, 3]
+            data[6:10] = mat_to_quat(self.grip_pose[:3, :3])
+            data[10] = 1.0
+            weld.data = data
+            weld.solref = [0.01, 1.0]
+
+        self.clutter_handles: list = []
+        if self.scenario.clutter > 0:
+            self._add_bin(wb)
+            self._add_clutter(spec, wb, np.random.default_rng(s_clutter))
+
+        try:
+            self.model = spec.compile()
+        except Exception as exc:
+            raise ConfigError(f"the world of scenario {self.scenario.name!r} does not compile: {exc}") from None
+        self.spec = spec
+        self.data = mujoco.MjData(self.model)
+        self._index()
+        self.robot = SimRobot(self.model, self.data, driver)
+        self._reset_state()
+        judge_cfg = judge or JudgeConfig()
+        self.goal = self._home_tcp() if judge_cfg.goal is None else np.asarray(judge_cfg.goal, float)
+        self.judge = Judge(judge_cfg, self.goal, timeout_s=self.scenario.timeout_s,
+                           bare_hand=self.object_spec is None)
+        self.events: list[JudgeEvent] = []
+        self.last_contacts: ContactSummary | None = None
+        self.released = False
+        self._robot_moved = False
+
+    # --- building ----------------------------------------------------------------------------
+    def _resolve_object(self, name: str | None, mass: float):
+        if name is None:
+            return None
+        if Path(name).suffix.lower() in (".obj", ".stl"):
+            return objects_mod.mesh_object_spec(name, mass)
+        return objects_mod.get_object(name)
+
+    def _choose_grip(self, rng: np.random.Generator) -> str:
+        if self.scenario.grip != "auto":
+            if self.scenario.grip not in objects_mod.GRIPS:
+                raise ConfigError(f"scenario {self.scenario.name}: grip {self.scenario.grip!r} is not one of "
+                                  f"{objects_mod.GRIPS} (or auto)")
+            return self.scenario.grip
+        if self.object_spec is None:
+            return "side"
+        grips = self.object_spec.grips or ("side",)
+        return str(grips[int(rng.integers(len(grips)))])
+
+    def _giver_params(self):
+        return human_mod.GiverParams.from_scenario(self.scenario, self.object_spec)
+
+    def _build_spec(self) -> mujoco.MjSpec:
+        spec = mujoco.MjSpec()
+        spec.modelname = f"cell_{self.scenario.name}"
+        spec.option.timestep = self.timestep
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+        spec.option.impratio = 5.0
+        # Islands at rest (clutter settled in the bin) sleep until something touches them:
+        # a bin of four objects costs 180 us per step awake, 60 us asleep.
+        spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
+        w, h = self.camera_cfg.size
+        spec.visual.global_.offwidth = max(1280, w)
+        spec.visual.global_.offheight = max(720, h)
+        spec.visual.quality.shadowsize = 0
+        spec.visual.quality.offsamples = 0  # no multisampling: 3x cheaper on llvmpipe, and depth has none
+        spec.visual.headlight.ambient = [0.25, 0.25, 0.25]
+        spec.visual.headlight.diffuse = [0.35, 0.35, 0.35]
+        spec.visual.headlight.specular = [0.0, 0.0, 0.0]
+        spec.visual.map.znear = 0.01
+        wb = spec.worldbody
+
+        cx, cy = (TABLE_X[0] + TABLE_X[1]) / 2, (TABLE_Y[0] + TABLE_Y[1]) / 2
+        hx, hy = (TABLE_X[1] - TABLE_X[0]) / 2, (TABLE_Y[1] - TABLE_Y[0]) / 2
+        wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, 0.02],
+                    pos=[cx, cy, TABLE_TOP_Z - 0.02], rgba=[0.62, 0.52, 0.40, 1.0], friction=[0.8, 0.01, 0.001])
+        wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[4.0, 4.0, 0.1],
+                    pos=[0, 0, FLOOR_Z], rgba=[0.45, 0.45, 0.48, 1.0])
+        # A back wall behind the giver keeps the depth image's background finite, like a lab.
+        wb.add_geom(name="wall", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 3.0, 1.5],
+                    pos=[2.2, 0, FLOOR_Z + 1.5], rgba=[0.80, 0.80, 0.78, 1.0], contype=0, conaffinity=0)
+        wb.add_light(name="key", pos=[0.6, -0.6, 2.0], dir=[0, 0.3, -1], diffuse=[0.6, 0.6, 0.6],
+                     specular=[0.1, 0.1, 0.1], castshadow=False)
+        wb.add_light(name="fill", pos=[1.5, 0.8, 1.5], dir=[-0.6, -0.4, -0.7], diffuse=[0.3, 0.3, 0.3],
+                     specular=[0, 0, 0], castshadow=False)
+
+        panda = mujoco.MjSpec.from_file(str(PANDA_XML))
+        spec.attach(panda, prefix="panda/", frame=wb.add_frame(pos=[0, 0, TABLE_TOP_Z]))
+
+        pos = np.asarray(self.camera_cfg.position, float)
+        R = look_at_mj_rotation(pos, np.asarray(self.camera_cfg.look_at, float))
+        wb.add_camera(name=CAMERA_NAME, pos=pos.tolist(), quat=_quat_of(R), fovy=self.camera_cfg.fovy_deg)
+        return spec
+
+    def _add_bin(self, wb) -> None:
+        bx, by = BIN_CENTER
+        sx, sy, sz = BIN_SIZE
+        t = 0.006
+        color = [0.20, 0.35, 0.60, 1.0]
+        body = wb.add_body(name="bin", pos=[bx, by, TABLE_TOP_Z])
+        body.add_geom(name="bin_floor", type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx / 2, sy / 2, t / 2],
+                      pos=[0, 0, t / 2], rgba=color)
+        for i, (px, py, hx, hy) in enumerate([
+            (sx / 2 - t / 2, 0, t / 2, sy / 2), (-sx / 2 + t / 2, 0, t / 2, sy / 2),
+            (0, sy / 2 - t / 2, sx / 2, t / 2), (0, -sy / 2 + t / 2, sx / 2, t / 2),
+        ]):
+            body.add_geom(name=f"bin_wall{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, sz / 2],
+                          pos=[px, py, sz / 2], rgba=color)
+
+    def _add_clutter(self, spec, wb, rng: np.random.Generator) -> None:
+        pool = [k for k in objects_mod.CLUTTER if self.object_spec is None or k != self.object_spec.name]
+        picks = rng.choice(len(pool), size=self.scenario.clutter, replace=len(pool) < self.scenario.clutter)
+        for i, k in enumerate(picks):
+            h = objects_mod.add_object(spec, wb, objects_mod.get_object(pool[int(k)]), name=f"clutter{i}", rng=rng)
+            self.clutter_handles.append(h)
+
+    def _object_body_name(self) -> str:
+        return self.object_handle.root_body
+
+    def _index(self) -> None:
+        m = self.model
+        ngeom = m.ngeom
+        body_names = [m.body(i).name for i in range(m.nbody)]
+
+        def root_named(b: int) -> str:
+            # name of the child of the world that body b hangs under
+            while m.body_parentid[b] != 0:
+                b = m.body_parentid[b]
+            return body_names[b]
+
+        roots = [root_named(b) if b else "world" for b in range(m.nbody)]
+        self.body_is_robot = np.array([r.startswith("panda/") for r in roots])
+        self.body_is_human = np.array([body_names[b].startswith("human") or roots[b].startswith("human")
+                                       for b in range(m.nbody)])
+        self.object_body = -1
+        if self.object_spec is not None:
+            self.object_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, self._object_body_name())
+            if self.object_body < 0:
+                raise ConfigError(f"the object body {self._object_body_name()!r} is not in the world")
+        obj_root = body_names[self.object_body] if self.object_body >= 0 else None
+        self.body_is_object = np.array([obj_root is not None and roots[b] == obj_root for b in range(m.nbody)])
+        gb = m.geom_bodyid
+        self.geom_robot = self.body_is_robot[gb]
+        self.geom_human = self.body_is_human[gb] & ~self.geom_robot
+        self.geom_object = self.body_is_object[gb]
+        support = {"table", "floor", "bin_floor", "bin_wall0", "bin_wall1", "bin_wall2", "bin_wall3"}
+        self.geom_support = np.array([m.geom(i).name in support for i in range(ngeom)])
+        self.left_pad = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "panda/left_pad")
+        self.right_pad = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "panda/right_pad")
+        if self.left_pad < 0 or self.right_pad < 0:
+            raise ConfigError("panda.xml must name its finger pad geoms left_pad and right_pad")
+        labels = np.zeros(ngeom, np.uint8)
+        labels[self.geom_human] = LABEL_HAND
+        labels[self.geom_object] = LABEL_OBJECT
+        labels[self.geom_robot] = LABEL_ROBOT
+        self.label_of_geom = labels
+        # Surfaces the depth camera loses (the object table says which parts are dark or shiny).
+        flags = np.zeros(ngeom, np.uint8)
+        handles = ([self.object_handle] if self.object_handle is not None else []) + self.clutter_handles
+        for h in handles:
+            for gname in h.dark_geoms:
+                flags[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, gname)] |= FLAG_DARK
+            for gname in h.shiny_geoms:
+                flags[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, gname)] |= FLAG_SHINY
+        self.flags_of_geom = flags
+        self.palm_mocap = m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "human_palm")]
+        self.weld_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "giver_grip")
+        self.cam_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
+        self.obj_qadr = -1
+        if self.object_body >= 0:
+            jnt = m.body_jntadr[self.object_body]
+            if jnt >= 0 and m.jnt_type[jnt] == mujoco.mjtJoint.mjJNT_FREE:
+                self.obj_qadr = m.jnt_qposadr[jnt]
+
+    def _reset_state(self) -> None:
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        # The arm starts at home with the gripper open (panda.xml's keyframe "home").
+        d.qpos[self.robot.qadr] = Q_HOME
+        d.qpos[self.robot.finger_qadr] = 0.04
+        palm = self.script.palm_pose(0.0, False)
+        self._set_palm(palm)
+        if self.obj_qadr >= 0:
+            T = palm @ self.grip_pose
+            d.qpos[self.obj_qadr:self.obj_qadr + 3] = T[:3, 3]
+            d.qpos[self.obj_qadr + 3:self.obj_qadr + 7] = mat_to_quat(T[:3, :3])
+        self.robot.reset()
+        if self.clutter_handles:
+            qpos_arm = d.qpos[self.robot.qadr].copy()
+            self._drop_clutter()
+            d.qpos[self.robot.qadr] = qpos_arm
+        mujoco.mj_forward(m, d)
+        self.robot.reset()
+
+    def _home_tcp(self) -> np.ndarray:
+        """The tcp at the home configuration: the default centre of the drop region."""
+        d = mujoco.MjData(self.model)
+        qadr = self.robot.qadr
+        d.qpos[qadr] = Q_HOME
+        mujoco.mj_kinematics(self.model, d)
+        return d.site_xpos[self.robot.tcp_site].copy()
+
+    def _drop_clutter(self) -> None:
+        m, d = self.model, self.data
+        bx, by = BIN_CENTER
+        sx, sy, _ = BIN_SIZE
+        for i, h in enumerate(self.clutter_handles):
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, h.root_body)
+            jnt = m.body_jntadr[b]
+            if jnt < 0:
+                continue
+            a = m.jnt_qposadr[jnt]
+            d.qpos[a:a + 3] = [bx + self.rng_misc.uniform(-0.3, 0.3) * sx, by + self.rng_misc.uniform(-0.3, 0.3) * sy,
+                               TABLE_TOP_Z + 0.05 + 0.06 * i]
+            q = self.rng_misc.normal(size=4)
+            d.qpos[a + 3:a + 7] = q / np.linalg.norm(q)
+        # Let the clutter settle before the episode starts; the robot and the giver wait.
+        mujoco.mj_step(m, d, nstep=int(0.6 / self.timestep))
+        d.time = 0.0
+        d.qvel[:] = 0.0
+
+    # --- running -----------------------------------------------------------------------------
+    def _set_palm(self, T: np.ndarray) -> None:
+        self.data.mocap_pos[self.palm_mocap] = T[:3, 3]
+        self.data.mocap_quat[self.palm_mocap] = mat_to_quat(T[:3, :3])
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def step_to(self, t_s: float) -> None:
+        """Run control ticks until sim time reaches t_s (never beyond by more than one tick)."""
+        while self.data.time < t_s - 1e-9:
+            self.tick()
+
+    def tick(self) -> None:
+        m, d = self.model, self.data
+        t = float(d.time)
+        if not self._robot_moved and self.robot.moving():
+            self._robot_moved = True
+        if self.released:
+            self.script.on_release(t)
+        self._set_palm(self.script.palm_pose(t + self.control_dt, self._robot_moved))
+        self.robot.update(t, self.control_dt)
+        mujoco.mj_step(m, d, nstep=self.substeps)
+        c = self.contacts()
+        self.last_contacts = c
+        evs = self.judge.update(float(d.time), c, presented=self.script.presented(float(d.time)),
+                                human_holds=not self.released, attempts=self.robot.gripper_closings)
+        if self.judge.release_due and not self.released:
+            self.release()
+        self.events.extend(evs)
+
+    def release(self) -> None:
+        """The giver lets go: the weld holding the object switches off."""
+        self.released = True
+        if self.weld_id >= 0:
+            self.data.eq_active[self.weld_id] = 0
+        self.script.on_release(float(self.data.time))
+
+    @property
+    def done(self) -> bool:
+        return self.judge.ended
+
+    def take_events(self) -> list[JudgeEvent]:
+        out, self.events = self.events, []
+        return out
+
+    # --- observation -------------------------------------------------------------------------
+    def contacts(self) -> ContactSummary:
+        d = self.data
+        n = d.ncon
+        left = right = other = support = False
+        force = 0.0
+        if n:
+            g = d.contact.geom[:n]
+            g1, g2 = g[:, 0], g[:, 1]
+            valid = (g1 >= 0) & (g2 >= 0)
+            g1c, g2c = np.where(valid, g1, 0), np.where(valid, g2, 0)
+            obj1, obj2 = self.geom_object[g1c] & valid, self.geom_object[g2c] & valid
+            rob1, rob2 = self.geom_robot[g1c] & valid, self.geom_robot[g2c] & valid
+            hum1, hum2 = self.geom_human[g1c] & valid, self.geom_human[g2c] & valid
+            sup1, sup2 = self.geom_support[g1c] & valid, self.geom_support[g2c] & valid
+            with_obj = (obj1 & ~obj2) | (obj2 & ~obj1)
+            other_geom = np.where(obj1, g2c, g1c)
+            left = bool(np.any(with_obj & (other_geom == self.left_pad)))
+            right = bool(np.any(with_obj & (other_geom == self.right_pad)))
+            other = bool(np.any(with_obj & self.geom_robot[other_geom]
+                                & (other_geom != self.left_pad) & (other_geom != self.right_pad)))
+            support = bool(np.any((obj1 & sup2) | (obj2 & sup1)))
+            rh = np.nonzero((rob1 & hum2) | (rob2 & hum1))[0]
+            if len(rh):
+                f6 = np.zeros(6)
+                for i in rh:
+                    mujoco.mj_contactForce(self.model, d, int(i), f6)
+                    force = max(force, float(f6[0]))
+        oz = float(d.xpos[self.object_body][2]) if self.object_body >= 0 else 1.0
+        return ContactSummary(left, right, other, force, support, oz, tuple(self.robot.tcp_pose()[:3, 3]))
+
+    def camera_pose(self) -> np.ndarray:
+        return camera_optical_pose(self.model, self.data, self.cam_id)
+
+    def palm_pose(self) -> np.ndarray:
+        T = np.eye(4)
+        b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "human_palm")
+        T[:3, :3] = self.data.xmat[b].reshape(3, 3)
+        T[:3, 3] = self.data.xpos[b]
+        return T
+
+    def object_pose(self) -> np.ndarray | None:
+        if self.object_body < 0:
+            return None
+        T = np.eye(4)
+        T[:3, :3] = self.data.xmat[self.object_body].reshape(3, 3)
+        T[:3, 3] = self.data.xpos[self.object_body]
+        return T
+
+    def truth(self) -> TruthSample:
+        return TruthSample(self.object_pose(), self.palm_pose())
+
+    def keypoints(self) -> dict[str, np.ndarray]:
+        """Ground-truth wrist, palm, hand tip and thumb positions in base (body tracker input)."""
+        return human_mod.keypoints(self.model, self.data, self.human)
