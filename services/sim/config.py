@@ -73,7 +73,7 @@ class BodyTrackingConfig(_Sub):
 class DriverConfig(_Sub):
     """The simulated Franka driver: command checks and reflexes."""
 
-    state_hz: float = Field(default=500.0, ge=250, le=1000, description="robot/state publish rate")
+    state_hz: float = Field(default=250.0, ge=250, le=1000, description="robot/state publish rate (control ticks once per state)")
     hold_after_s: float = Field(default=0.05, gt=0, description="no command for this long -> hold the arm")
     max_tracking_error_rad: float = Field(
         default=0.3, gt=0, description="a setpoint this far from the measured joint is a jump: rejected"

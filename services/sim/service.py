@@ -10,7 +10,7 @@ It owns time (DESIGN "Clock and simulation"): every stamp it writes is sim time,
 requested factor (default 1.0, never faster; slower when the CPU cannot keep up, and `clock`
 says so). Every other service runs with --sim-time against it.
 
-Publishes: clock, robot/state (500 Hz), camera/rgbd (15 FPS), camera/body (15 Hz, delivered
+Publishes: clock, robot/state (250 Hz; control ticks once per state), camera/rgbd (15 FPS), camera/body (15 Hz, delivered
 with the tracker's latency), sim/episode (start, presented, released, end), sim/truth (only with
 --truth), metrics/sim. Consumes: robot/command (JointCommand), robot/gripper (GripperCommand).
 
