@@ -3,6 +3,7 @@
     handover perception label RECORDING.mcap -o DATASET      bare-hand recording -> masks, no annotation
     handover perception train DATASET -o MODEL.pt            train the FCN from scratch (progress bar)
     handover perception eval MODEL.pt DATASET                pixel accuracy, fwIoU, mean IoU, hand IoU
+    handover calibrate RECORDING.mcap -o camera_pose.json    camera pose in base (ChArUco on the gripper)
 
 A recording is an MCAP file of the bus (``handover record``) with camera/rgbd and camera/body,
 e.g. of the sim's bare_hand scenario; with sim/truth in it (the sim run with --truth), `label`
@@ -89,6 +90,56 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    from common.geometry import matrix_to_pose
+    from services.perception.calibrate import BoardSpec, solve, views_from_recording
+    from services.perception.drivers import save_camera_pose
+
+    spec = BoardSpec(args.squares_x, args.squares_y, args.square, args.marker, args.dictionary)
+    poses, dets, K = views_from_recording(args.recording, spec, max_speed=args.max_speed)
+    if len(dets) < args.min_views:
+        raise HandoverError(f"the board was seen at {len(dets)} still arm poses; need at least {args.min_views}: "
+                            "move the arm through more poses that show the board to the camera")
+    cal = solve(poses, dets, K)
+    info = {"views": cal.samples, "rms_px": round(cal.rms_px, 3), "recording": str(args.recording),
+            "board": {"squares": [spec.squares_x, spec.squares_y], "square_m": spec.square_m, "marker_m": spec.marker_m,
+                      "dictionary": spec.dictionary},
+            "board_in_tcp": {"position": cal.T_grip_board[:3, 3].tolist()}}
+    save_camera_pose(args.output, matrix_to_pose(cal.T_base_cam), info)
+    print(json.dumps({"camera_pose_file": str(args.output), **info,
+                      "position": cal.T_base_cam[:3, 3].tolist()}, indent=2))
+    return 0
+
+
+def _add_calibrate_args(cp: argparse.ArgumentParser) -> None:
+    cp.add_argument("recording", type=Path, metavar="RECORDING.mcap",
+                    help="camera/rgbd + robot/state while the gripper shows the board at several still poses")
+    cp.add_argument("-o", "--output", type=Path, required=True, metavar="camera_pose.json")
+    cp.add_argument("--squares-x", type=int, default=5)
+    cp.add_argument("--squares-y", type=int, default=7)
+    cp.add_argument("--square", type=float, default=0.04, help="square side, m")
+    cp.add_argument("--marker", type=float, default=0.03, help="marker side, m")
+    cp.add_argument("--dictionary", default="DICT_5X5_100")
+    cp.add_argument("--max-speed", type=float, default=0.01, help="joint speed (rad/s) under which the arm counts as still")
+    cp.add_argument("--min-views", type=int, default=5)
+    cp.set_defaults(func=_calibrate, cmd="calibrate")
+
+
+def calibrate_main(argv: list[str] | None = None) -> int:
+    """`handover calibrate RECORDING.mcap -o camera_pose.json`: ChArUco hand-eye calibration."""
+    p = argparse.ArgumentParser(prog="handover calibrate", description=(
+        "Camera pose in the robot base from a ChArUco board held by the gripper. Record camera/rgbd and "
+        "robot/state (`handover record`) while the arm holds the board still at 6+ poses facing the camera, "
+        "then run this on the recording; point source.camera_pose_file at the output."))
+    _add_calibrate_args(p)
+    args = p.parse_args(argv)
+    try:
+        return args.func(args)
+    except HandoverError as exc:
+        print(f"handover calibrate: {exc}", file=sys.stderr)
+        return 2
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="handover perception", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -126,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--labels", action="store_true", help="score against the dataset's labels even when it has ground truth")
     ep.add_argument("--json", action="store_true", help="also print the metrics as one JSON line")
     ep.set_defaults(func=_eval)
+
+    _add_calibrate_args(sub.add_parser("calibrate", help="camera pose in base from a ChArUco board held by the gripper"))
     return p
 
 

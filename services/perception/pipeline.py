@@ -63,6 +63,10 @@ class CloudResult:
     n_robot: int = 0
     detail: str = ""
     timings_ms: dict[str, float] = field(default_factory=dict)
+    # per cropped point, before voxels (for evaluation): ROI cell, hand label, survived self-filter
+    pixels: np.ndarray | None = None
+    is_hand: np.ndarray | None = None
+    kept: np.ndarray | None = None
 
 
 def decode_color(img: m.Image) -> np.ndarray | None:
@@ -150,12 +154,12 @@ class Extractor:
         pts = transform_points(T_base_cam, crop.points)
         n_robot = 0
         sf = self.self_filter
+        keep = np.ones(len(pts), dtype=bool)
         if sf.enabled and robot_q is not None and self.robot_distance is not None and len(pts):
             keep = self.robot_distance(np.asarray(robot_q, dtype=np.float64), pts) > sf.margin_m
             n_robot = int((~keep).sum())
-            pts, is_hand = pts[keep], is_hand[keep]
-        hand = voxel_downsample(pts[is_hand], c.voxel_m)
-        obj = voxel_downsample(pts[~is_hand], c.voxel_m)
+        hand = voxel_downsample(pts[is_hand & keep], c.voxel_m)
+        obj = voxel_downsample(pts[~is_hand & keep], c.voxel_m)
         palm_base = T_base_cam @ palm_frame(kp, kp["palm"])
         timings["clouds"] = (time.perf_counter() - t2) * 1e3
         reason = None
@@ -164,7 +168,8 @@ class Extractor:
             reason = "no_object_points"
             detail = f"{len(obj)} object points after labelling and self-filtering"
         return CloudResult(
-            reason, hand, obj, palm_base, crop.roi, mask, len(crop.points), crop.flying, n_robot, detail, timings
+            reason, hand, obj, palm_base, crop.roi, mask, len(crop.points), crop.flying, n_robot, detail, timings,
+            crop.pixels, is_hand, keep,
         )
 
 

@@ -115,3 +115,25 @@ def test_body_matcher_waits_for_late_body_frames_and_matches_by_stamp():
     assert bm.match(1500 * ms, 1900 * ms)[0] == "no_body"
     bm.add(_body(950 * ms))  # out of order
     assert bm.match(951 * ms, 1100 * ms)[1].header.stamp_ns == 950 * ms
+
+
+def test_color_fallback_finds_skin_and_not_the_blue_object():
+    from services.perception.segment import ColorSegmenter
+
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene)
+    res = Extractor(ColorSegmenter(), CropConfig(voxel_m=0.0)).process(frame, body)
+    roi_lab = lab[res.roi.slices]
+    assert not (res.mask & (roi_lab == syn.OBJECT)).any()
+    near_palm = res.mask & (roi_lab == syn.HAND)
+    assert near_palm.sum() > 0.8 * res.mask.sum() and near_palm.sum() > 1000
+
+
+def test_make_segmenter_falls_back_to_depth_without_a_checkpoint(tmp_path):
+    from services.perception.config import PerceptionConfig
+    from services.perception.segment import make_segmenter
+
+    cfg = PerceptionConfig.model_validate({"net": {"checkpoint": str(tmp_path / "none.pt")}})
+    assert make_segmenter(cfg).name == "depth"
+    cfg = PerceptionConfig.model_validate({"segmenter": "color"})
+    assert make_segmenter(cfg).name == "color"

@@ -1,0 +1,170 @@
+"""Benchmark of the perception stage: segmentation quality on frames with ground truth, and
+speed from decoding the RGBD frame to encoding the clouds (what the service does per frame,
+without the zenoh transport, which bench/bus.py measures).
+
+    .venv/bin/python bench/perception.py                         # synthetic frames (no sim needed)
+    .venv/bin/python bench/perception.py --recording held_out.mcap   # sim episodes recorded with --truth
+
+Prints one JSON object. Per segmenter (the light and ResNet-50 FCNs, and the non-learned depth
+fallback): ``hand_iou`` (hand points, crop-level), ``hand_as_object`` (share of true hand points
+labelled object), ``object_kept`` (share of true object points published as object),
+``fps_360p`` / ``fps_720p`` and ``p50_ms`` (360p). A network without a trained checkpoint is
+timed with random weights and its quality fields are null. Top-level fields repeat the
+service's default segmenter (the light net when its checkpoint exists, else the fallback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from common import codec  # noqa: E402
+from common import messages as m  # noqa: E402
+from common.geometry import matrix_to_pose  # noqa: E402
+from services.perception import synthetic as syn  # noqa: E402
+from services.perception.config import DEFAULT_MODEL, CropConfig  # noqa: E402
+from services.perception.pipeline import Extractor  # noqa: E402
+from services.perception.segment import DepthSegmenter, NetSegmenter  # noqa: E402
+
+HAND, OBJECT = 1, 2
+
+
+def synthetic_frames(width: int, height: int, n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        scene = syn.random_hand_scene(rng, with_object=True)
+        frame, body, lab = syn.frame_messages(scene, width, height, stamp_ns=(k + 1) * 10**8)
+        out.append((codec.encode(frame), body, lab))
+    return out
+
+
+def recording_frames(path: Path, limit: int):
+    from services.perception.labels import paired_frames, read_recording
+
+    bodies, stream = read_recording(path)
+    out = []
+    for frame, body, truth in paired_frames(stream, bodies):
+        if truth is None:
+            continue
+        out.append((codec.encode(frame), body, truth))
+        if len(out) >= limit:
+            break
+    return out
+
+
+def quality(ex: Extractor, frames) -> dict:
+    tp = fp = fn = 0
+    hand_total = hand_as_obj = obj_total = obj_kept = 0
+    for data, body, truth in frames:
+        frame = codec.decode(data, m.RgbdFrame)
+        res = ex.process(frame, body)
+        if res.pixels is None:
+            continue
+        rows, cols = res.roi.to_image(res.pixels).T
+        t = truth[rows, cols]
+        pred_hand = res.is_hand
+        tp += int((pred_hand & (t == HAND)).sum())
+        fp += int((pred_hand & (t != HAND)).sum())
+        fn += int((~pred_hand & (t == HAND)).sum())
+        hand_total += int((t == HAND).sum())
+        hand_as_obj += int((~pred_hand & res.kept & (t == HAND)).sum())
+        obj_total += int((t == OBJECT).sum())
+        obj_kept += int((~pred_hand & res.kept & (t == OBJECT)).sum())
+    return {
+        "hand_iou": tp / max(tp + fp + fn, 1),
+        "hand_as_object": hand_as_obj / max(hand_total, 1),
+        "object_kept": obj_kept / max(obj_total, 1),
+    }
+
+
+def speed(ex: Extractor, frames, repeats: int) -> dict:
+    """Decode -> process -> build and encode the clouds message, per frame."""
+    times = []
+    for r in range(repeats):
+        for data, body, _ in frames:
+            t0 = time.perf_counter()
+            frame = codec.decode(data, m.RgbdFrame)
+            res = ex.process(frame, body)
+            if res.reason is None:
+                codec.encode(m.HandObjectClouds(
+                    header=m.Header(stamp_ns=frame.header.stamp_ns, source_stamp_ns=frame.header.stamp_ns),
+                    hand_points=res.hand_points, object_points=res.object_points, palm=matrix_to_pose(res.palm_base)))
+            times.append(time.perf_counter() - t0)
+    t = np.array(times[len(frames):] if repeats > 1 else times)  # first pass warms up
+    return {"fps": float(1.0 / t.mean()), "p50_ms": float(np.median(t) * 1e3), "p99_ms": float(np.percentile(t, 99) * 1e3)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--recording", type=Path, help="held-out MCAP with camera/rgbd, camera/body and sim/truth")
+    ap.add_argument("--light", type=Path, default=DEFAULT_MODEL, help="light checkpoint")
+    ap.add_argument("--resnet50", type=Path, default=DEFAULT_MODEL.with_name("hand_resnet50.pt"))
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (the service's net.threads)")
+    ap.add_argument("--skip-resnet50", action="store_true")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from services.perception.net import HandSegNet, save_checkpoint
+
+    if args.recording:
+        qual_frames = recording_frames(args.recording, args.frames)
+        source = f"recording {args.recording}"
+    else:
+        qual_frames = synthetic_frames(640, 360, args.frames, seed=100)
+        source = "synthetic ray-cast frames (services/perception/synthetic.py); no sim episodes"
+    speed_frames = {"360p": synthetic_frames(640, 360, 4, seed=200) if args.recording is None else qual_frames[:8],
+                    "720p": synthetic_frames(1280, 720, 4, seed=300)}
+    crop = CropConfig()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_perception_"))
+    segmenters = {"depth_fallback": (DepthSegmenter(), True)}
+    for arch, path in (("light", args.light), ("fpn_resnet50", args.resnet50)):
+        if arch == "fpn_resnet50" and args.skip_resnet50:
+            continue
+        trained = Path(path).is_file()
+        if not trained:
+            path = tmp / f"{arch}_random.pt"
+            save_checkpoint(path, HandSegNet(arch), 160, {"note": "random weights, timing only"})
+        segmenters[arch] = (NetSegmenter(path, "cpu", threads=args.threads), trained)
+    out: dict = {"source": source, "threads": args.threads, "cpu_count": os.cpu_count(), "segmenters": {}}
+    for name, (seg, trained) in segmenters.items():
+        ex = Extractor(seg, crop)
+        row: dict = {"trained": trained}
+        q = quality(ex, qual_frames) if trained else {"hand_iou": None, "hand_as_object": None, "object_kept": None}
+        row.update(q)
+        for res_name, frames in speed_frames.items():
+            sp = speed(ex, frames, args.repeats)
+            row[f"fps_{res_name}"] = sp["fps"]
+            row[f"p50_ms_{res_name}"] = sp["p50_ms"]
+        row["p50_ms"] = row["p50_ms_360p"]
+        if torch.cuda.is_available() and name != "depth_fallback":
+            ckpt = args.light if name == "light" else args.resnet50
+            if not Path(ckpt).is_file():
+                ckpt = tmp / f"{name}_random.pt"
+            exc = Extractor(NetSegmenter(ckpt, "cuda"), crop)
+            row["fps_720p_cuda"] = speed(exc, speed_frames["720p"], args.repeats)["fps"]
+        out["segmenters"][name] = row
+    default = "light" if segmenters.get("light", (None, False))[1] else "depth_fallback"
+    out["default_segmenter"] = default
+    for k in ("hand_iou", "hand_as_object", "object_kept", "fps_360p", "fps_720p", "p50_ms"):
+        out[k] = out["segmenters"][default][k]
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
