@@ -48,6 +48,28 @@ REASONS = ("bad_frame", "no_body", "no_palm", "no_depth", "no_object_points")
 RobotDistance = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
+def sphere_robot_distance(spheres) -> RobotDistance:
+    """Per-point signed distance to the robot, from a sphere model ``spheres(q) -> (centres, radii)``
+    (common/robot/collision.py `SphereModel.spheres`, fingers fully open: the conservative side).
+
+    Only the spheres near the cloud's bounding box are tested: in the palm crop that is the
+    gripper and the last links, so the cost stays a few hundred points x ~15 spheres.
+    """
+
+    def distance(q: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        centers, radii = spheres(q)
+        slack = radii[:, None] + 0.15
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        near = np.all((centers >= lo - slack) & (centers <= hi + slack), axis=1)
+        if not near.any():
+            return np.full(len(pts), np.inf, dtype=np.float32)
+        c = centers[near].astype(np.float32)
+        d = np.sqrt(((pts[:, None, :] - c[None]) ** 2).sum(-1)) - radii[near].astype(np.float32)
+        return d.min(axis=1)
+
+    return distance
+
+
 @dataclass(frozen=True)
 class CloudResult:
     """What one frame gave. ``reason`` None means publish; otherwise it names why not."""

@@ -27,7 +27,7 @@ from common.geometry import matrix_to_pose
 from common.service import Service, run_service
 from services.perception import drivers
 from services.perception.config import PerceptionConfig
-from services.perception.pipeline import BodyMatcher, Extractor
+from services.perception.pipeline import BodyMatcher, Extractor, sphere_robot_distance
 from services.perception.segment import make_segmenter
 
 log = logging.getLogger(__name__)
@@ -40,8 +40,7 @@ def robot_distance_model():
     except ImportError as exc:
         log.warning("robot self-filter off: common.robot.collision is not importable (%s)", exc)
         return None
-    model = SphereModel()
-    return lambda q, pts: np.asarray(model.signed_distance(q, pts))
+    return sphere_robot_distance(SphereModel().spheres)
 
 
 class PerceptionService(Service):

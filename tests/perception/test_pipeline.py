@@ -137,3 +137,36 @@ def test_make_segmenter_falls_back_to_depth_without_a_checkpoint(tmp_path):
     assert make_segmenter(cfg).name == "depth"
     cfg = PerceptionConfig.model_validate({"segmenter": "color"})
     assert make_segmenter(cfg).name == "color"
+
+
+def test_the_pandas_own_gripper_is_removed_with_common_robot_sphere_model():
+    from common.geometry import invert
+    from common.robot.collision import SphereModel
+    from common.robot.kinematics import PandaKinematics
+    from common.robot.limits import Q_HOME
+    from services.perception.pipeline import sphere_robot_distance
+
+    model = SphereModel()
+    q = np.asarray(Q_HOME, dtype=float)
+    tcp = PandaKinematics().fk(q, "tcp")[:3, 3]
+    # a camera 0.8 m in front of the gripper, looking back at it along -x of base
+    eye = tcp + np.array([0.8, 0.0, 0.1])
+    z = (tcp - eye) / np.linalg.norm(tcp - eye)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    T_base_cam = make_transform(np.stack([x, np.cross(z, x), z], axis=1), eye)
+    T_cam_base = invert(T_base_cam)
+    palm_cam = transform_points(T_cam_base, (tcp + np.array([0.12, 0.0, 0.0]))[None])[0]
+    scene = syn.hand_scene(palm=palm_cam)
+    centers, radii = model.spheres(q)
+    for c, r in zip(transform_points(T_cam_base, centers), radii):
+        scene.spheres.append((c, float(r), syn.ROBOT))
+    frame, body, lab = syn.frame_messages(scene, T_base_cam=T_base_cam)
+    ex = Extractor(TruthSegmenter(lab), CropConfig(voxel_m=0.0, flying_filter=False),
+                   robot_distance=sphere_robot_distance(model.spheres))
+    res = ex.process(frame, body, q)
+    rows, cols = res.roi.to_image(res.pixels).T
+    t = lab[rows, cols]
+    assert (t == syn.ROBOT).sum() > 100  # the gripper is in the crop
+    assert not (res.kept & (t == syn.ROBOT)).any()  # and none of it is published
+    assert res.kept[t == syn.OBJECT].mean() > 0.9
