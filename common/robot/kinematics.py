@@ -97,7 +97,9 @@ def _combine_into(cols: tuple[np.ndarray, ...], plan: _Plan, out: np.ndarray,
         if w0 == 1.0:
             out[...] = cols[k0]
         elif w0 == -1.0:
-            np.negative(cols[k0], out=out)
+            # Not np.negative(..., out=out): numpy 2.4 computes it wrongly for (3, 1) strided
+            # views (a batch of one); the binary ufuncs are fine.
+            np.multiply(cols[k0], -1.0, out=out)
         else:
             np.multiply(cols[k0], w0, out=out)
     else:

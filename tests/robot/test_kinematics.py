@@ -39,8 +39,9 @@ def test_home_pose(kin):
     np.testing.assert_allclose(flange[:3, 3], [0.30689, 0.0, 0.59028], atol=1e-4)
 
 
-def test_batch_equals_pinocchio_for_every_frame(kin):
-    Q = kin.random_configurations(100, np.random.default_rng(1))
+@pytest.mark.parametrize("n", [1, 2, 100])
+def test_batch_equals_pinocchio_for_every_frame(kin, n):
+    Q = kin.random_configurations(n, np.random.default_rng(1))
     for frame in kin.frame_names:
         T_pin = np.array([kin.fk(q, frame) for q in Q])
         J_pin = np.array([kin.jacobian(q, frame) for q in Q])
@@ -50,7 +51,7 @@ def test_batch_equals_pinocchio_for_every_frame(kin):
         np.testing.assert_allclose(kin.fk_batch(Q, frame), T_pin, atol=1e-12)
         np.testing.assert_allclose(kin.jacobian_batch(Q, frame), J_pin, atol=1e-12)
     all_poses = kin.fk_all_batch(Q[:5])
-    for i in range(5):
+    for i in range(min(n, 5)):
         single = kin.fk_all(Q[i])
         for k, name in enumerate(kin.frame_names):
             np.testing.assert_allclose(all_poses[i, k], single[name], atol=1e-12)
