@@ -36,6 +36,7 @@ import queue
 import sys
 import threading
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -52,7 +53,7 @@ from services.control.trajectory import Setpoint
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BackendUnavailable", "RobotBackend", "SimBusBackend", "RealtimeLoop", "FrankaBackend",
+__all__ = ["BackendUnavailable", "RobotBackend", "SimBusBackend", "RawState", "RealtimeLoop", "to_message", "FrankaBackend",
            "PandaBackend", "Fr3Backend", "make_backend", "backend_limits"]
 
 
@@ -145,25 +146,37 @@ class SimBusBackend(RobotBackend):
 
 # ------------------------------------------------------------------------------------- real arms
 
+@dataclass(frozen=True)
+class RawState:
+    """A measured state as the 1 kHz thread hands it over (the RobotState is built elsewhere)."""
+
+    q: np.ndarray
+    dq: np.ndarray
+    stamp_ns: int
+    seq: int
+    gripper_width: float
+    grasped: bool
+
+
 class RealtimeLoop:
     """The body of a real arm's 1 kHz callback: measured state in, commanded positions out.
 
     Only interpolation runs here (`Controller.step`); the measured state goes to the controller
-    (the update side reads it) and, every `publish_every` ticks, to `on_state` as an m.RobotState
-    (the service publishes it on robot/state). `tick` is what libfranka's callback calls; tests
-    call it from a fake 1 kHz arm.
+    (the update side reads it) and, every `publish_every` ticks, to `on_sample` as a `RawState`:
+    building and validating an m.RobotState (with its FK) costs more than the whole ruckig step,
+    so that happens on the service thread (`to_message`). `tick` is what libfranka's callback
+    calls; tests call it from a fake 1 kHz arm.
     """
 
     def __init__(self, controller: Controller, clock: Clock, publish_every: int = 4,
-                 on_state: Callable[[m.RobotState], None] | None = None):
+                 on_sample: Callable[[RawState], None] | None = None):
         self.controller = controller
         self.clock = clock
         self.publish_every = max(1, publish_every)
-        self.on_state = on_state
+        self.on_sample = on_sample
         self.ticks = 0
         self.gripper_width = 0.08
         self.grasped = False
-        self._kin = PandaKinematics(limits=controller.limits)  # this thread's own pinocchio data
         self.last_setpoint: Setpoint | None = None
 
     def anchor(self, q_d: np.ndarray) -> None:
@@ -177,13 +190,17 @@ class RealtimeLoop:
         sp = c.step(dt)
         self.last_setpoint = sp
         self.ticks += 1
-        if self.on_state is not None and self.ticks % self.publish_every == 0:
-            T = self._kin.fk(np.asarray(q, dtype=np.float64), "tcp")
-            self.on_state(m.RobotState(header=m.Header(stamp_ns=now, seq=self.ticks),
-                                       q=np.array(q, dtype=np.float64), dq=np.array(dq, dtype=np.float64),
-                                       gripper_width=min(max(self.gripper_width, 0.0), 0.1),
-                                       grasped=self.grasped, ee_pose=matrix_to_pose(T)))
+        if self.on_sample is not None and self.ticks % self.publish_every == 0:
+            self.on_sample(RawState(np.array(q, dtype=np.float64), np.array(dq, dtype=np.float64), now,
+                                    self.ticks, self.gripper_width, self.grasped))
         return sp.q
+
+
+def to_message(raw: RawState, kin: PandaKinematics) -> m.RobotState:
+    """The robot/state message of a measured state (tcp pose by forward kinematics)."""
+    return m.RobotState(header=m.Header(stamp_ns=raw.stamp_ns, seq=raw.seq), q=raw.q, dq=raw.dq,
+                        gripper_width=min(max(raw.gripper_width, 0.0), 0.1), grasped=raw.grasped,
+                        ee_pose=matrix_to_pose(kin.fk(raw.q, "tcp")))
 
 
 class FrankaBackend(RobotBackend):
@@ -200,7 +217,8 @@ class FrankaBackend(RobotBackend):
         self.clock = clock
         self.publish_every = max(1, int(round(1000.0 / publish_hz)))
         self._on_state_extra = on_state
-        self._states: queue.Queue[m.RobotState] = queue.Queue(maxsize=1)
+        self._states: queue.Queue[RawState] = queue.Queue(maxsize=1)
+        self._kin = PandaKinematics(limits=limits)  # for robot/state's tcp pose, service thread
         self._grip_q: queue.Queue[GripperRequest | None] = queue.Queue()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -215,24 +233,26 @@ class FrankaBackend(RobotBackend):
             raise BackendUnavailable(f"the {self.name} backend needs the Python package '{self.module}' "
                                      f"({exc}); {self.install_hint}") from None
 
-    def _publish(self, state: m.RobotState) -> None:
+    def _publish(self, raw: RawState) -> None:
         # Runs on the realtime thread: never block it; the service takes the newest state.
         try:
             self._states.get_nowait()
         except queue.Empty:
             pass
         try:
-            self._states.put_nowait(state)
+            self._states.put_nowait(raw)
         except queue.Full:
             pass
-        if self._on_state_extra is not None:
-            self._on_state_extra(state)
 
     def wait_state(self, timeout: float) -> m.RobotState | None:
         try:
-            return self._states.get(timeout=timeout)
+            raw = self._states.get(timeout=timeout) if timeout > 0 else self._states.get_nowait()
         except queue.Empty:
             return None
+        msg = to_message(raw, self._kin)
+        if self._on_state_extra is not None:
+            self._on_state_extra(msg)
+        return msg
 
     def start(self, controller: Controller) -> None:
         self.loop = RealtimeLoop(controller, self.clock, self.publish_every, self._publish)

@@ -144,14 +144,18 @@ class RmpFlow:
         model = self.kin.model
         self._model = model
         self._data = model.createData()
-        self._sphere_frame_ids = np.array([model.getFrameId(f) for f in self.spheres.frames])
-        self._unique_frames = np.unique(self._sphere_frame_ids)
-        self._frame_slot = np.searchsorted(self._unique_frames, self._sphere_frame_ids)
-        # joints 1..k move a point on a frame whose parent joint is k
-        parent = np.array([model.frames[int(f)].parentJoint for f in self._sphere_frame_ids])
+        # Every sphere is fixed in its frame, and every frame in its parent joint: store each centre
+        # in its parent joint's frame once, so a tick needs only the 7 joint placements.
+        fids = [model.getFrameId(f) for f in self.spheres.frames]
+        parent = np.array([model.frames[f].parentJoint for f in fids])
+        self._sphere_joint = parent - 1  # index into joints 1..7
+        self._sphere_local = np.array([model.frames[f].placement.act(c)
+                                       for f, c in zip(fids, self.spheres.centres)])
         self._mask = (np.arange(1, 8)[None, :] <= parent[:, None]).astype(np.float64)  # (S, 7)
-        self._tcp_id = model.getFrameId("tcp")
-        self._hand_id = model.getFrameId("hand")
+        tcp = model.frames[model.getFrameId("tcp")]
+        if tcp.parentJoint != 7:
+            raise ValueError("the tcp frame must hang on joint7")
+        self._tcp_local = tcp.placement.homogeneous.copy()
         T_hand = self.kin.fk(limits.q_home, "hand")
         T_tcp = self.kin.fk(limits.q_home, "tcp")
         self.hand_to_tcp = np.linalg.inv(T_hand) @ T_tcp
@@ -159,38 +163,37 @@ class RmpFlow:
     # ------------------------------------------------------------------ kinematics of one tick
 
     def _placements(self, q: np.ndarray):
+        """Joint axes Z (7, 3), origins O (7, 3), all joint frames (7, 4, 4) in base, tcp (4, 4)."""
         pin.forwardKinematics(self._model, self._data, q)
         oMi = self._data.oMi
-        Z = np.array([oMi[j].rotation[:, 2] for j in range(1, 8)])  # joint axes (7, 3)
-        O = np.array([oMi[j].translation for j in range(1, 8)])  # joint origins (7, 3)
-        frames = {}
-        for fid in list(self._unique_frames) + [self._tcp_id]:
-            M = pin.updateFramePlacement(self._model, self._data, int(fid))
-            frames[int(fid)] = (M.rotation.copy(), M.translation.copy())
-        return Z, O, frames
+        H = np.array([oMi[j].homogeneous for j in range(1, 8)])
+        return H[:, :3, 2], H[:, :3, 3], H, H[6] @ self._tcp_local
 
     @staticmethod
-    def _point_jacobians(Z: np.ndarray, O: np.ndarray, P: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """Linear Jacobians (S, 3, 7) of points P (S, 3): column j is z_j x (p - o_j) where j moves p."""
-        D = P[:, None, :] - O[None, :, :]  # (S, 7, 3)
-        Zb = Z[None, :, :]
-        C = np.empty_like(D)
-        C[..., 0] = Zb[..., 1] * D[..., 2] - Zb[..., 2] * D[..., 1]
-        C[..., 1] = Zb[..., 2] * D[..., 0] - Zb[..., 0] * D[..., 2]
-        C[..., 2] = Zb[..., 0] * D[..., 1] - Zb[..., 1] * D[..., 0]
-        C *= mask[:, :, None]
-        return C.transpose(0, 2, 1)
+    def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        # written out: np.cross costs several times more on small arrays
+        out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+        out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+        out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+        out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+        return out
+
+    def _directional_jacobians(self, Z, ZxO, P, N, mask) -> np.ndarray:
+        """Rows n_l^T J_l (L, 7) of points P (L, 3) along unit directions N (L, 3).
+
+        n . (z_j x (p - o_j)) = z_j . (p x n) - n . (z_j x o_j): two small GEMMs instead of the
+        (L, 7, 3) tensor of full point Jacobians.
+        """
+        return (self._cross(P, N) @ Z.T - N @ ZxO.T) * mask
 
     def sphere_centres(self, q: np.ndarray) -> np.ndarray:
         """Centres (S, 3) of the control spheres in base at q (for tests and tools)."""
-        _, _, frames = self._placements(np.asarray(q, dtype=np.float64))
-        return self._centres(frames)
+        _, _, H, _ = self._placements(np.asarray(q, dtype=np.float64))
+        return self._centres(H)
 
-    def _centres(self, frames) -> np.ndarray:
-        Rs = np.array([frames[int(f)][0] for f in self._unique_frames])
-        ps = np.array([frames[int(f)][1] for f in self._unique_frames])
-        slot = self._frame_slot
-        return (Rs[slot] * self.spheres.centres[:, None, :]).sum(2) + ps[slot]
+    def _centres(self, H: np.ndarray) -> np.ndarray:
+        Hs = H[self._sphere_joint]
+        return (Hs[:, :3, :3] * self._sphere_local[:, None, :]).sum(2) + Hs[:, :3, 3]
 
     # ------------------------------------------------------------------ the tick
 
@@ -208,15 +211,15 @@ class RmpFlow:
             p_metric, p_gain, p_damp = cfg.posture_metric, cfg.posture_gain, cfg.posture_damping
         q = np.asarray(q, dtype=np.float64)
         qd = np.asarray(qd, dtype=np.float64)
-        Z, O, frames = self._placements(q)
+        Z, O, H, T_tcp = self._placements(q)
         M = np.zeros((7, 7))
         f = np.zeros(7)
 
-        R_tcp, p_tcp = frames[self._tcp_id]
+        R_tcp, p_tcp = T_tcp[:3, :3], T_tcp[:3, 3]
         pos_err = 0.0
         rot_err = 0.0
         if target is not None:
-            J_tcp = self._point_jacobians(Z, O, p_tcp[None], np.ones((1, 7)))[0]  # (3, 7)
+            J_tcp = self._cross(Z, p_tcp[None, :] - O).T  # (3, 7): column j is z_j x (p - o_j)
             # --- position attractor
             d = np.asarray(target.position, dtype=np.float64) - p_tcp
             dist = float(np.linalg.norm(d))
@@ -251,8 +254,8 @@ class RmpFlow:
         nearest = -1
         have_obs = obstacles is not None and len(obstacles) > 0
         if (have_obs or cfg.table_enabled) and cfg.collision_metric > 0:
-            C = self._centres(frames)
-            Js = self._point_jacobians(Z, O, C, self._mask)  # (S, 3, 7)
+            C = self._centres(H)
+            ZxO = self._cross(Z, O)
             r = self.spheres.radii
             dists = []
             jacs = []
@@ -267,10 +270,12 @@ class RmpFlow:
                 centre_d = np.sqrt((diff * diff).sum(1))
                 n = diff / np.maximum(centre_d, 1e-9)[:, None]
                 dists.append(centre_d - r)
-                jacs.append((n[:, :, None] * Js).sum(1))
+                jacs.append(self._directional_jacobians(Z, ZxO, C, n, self._mask))
             if cfg.table_enabled:
+                up = np.zeros_like(C)
+                up[:, 2] = 1.0
                 dists.append(C[:, 2] - r - cfg.table_height)
-                jacs.append(Js[:, 2, :])
+                jacs.append(self._directional_jacobians(Z, ZxO, C, up, self._mask))
             x = np.concatenate(dists)
             J = np.concatenate(jacs, axis=0)  # (L, 7)
             xd = J @ qd

@@ -1,0 +1,120 @@
+"""handover-control as a real process over zenoh: a fake 250 Hz robot driver, commands, stops."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from common.geometry import matrix_to_pose
+from common.robot.kinematics import PandaKinematics
+from common.robot.limits import PANDA
+from services.control import cli
+from tests.support import wait_for
+
+
+class FakeDriver:
+    """The sim's robot driver, reduced: publishes robot/state at 250 Hz, tracks commands exactly."""
+
+    def __init__(self, bus):
+        self.bus = bus
+        self.kin = PandaKinematics()
+        self.q = np.array(PANDA.q_home)
+        self.dq = np.zeros(7)
+        self.commands: list[m.JointCommand] = []
+        self.lock = threading.Lock()
+        bus.subscribe("robot/command", m.JointCommand, queue=1, on_message=self._on_cmd)
+        self.pub = bus.publisher("robot/state", m.RobotState)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _on_cmd(self, cmd):
+        with self.lock:
+            self.commands.append(cmd)
+            self.q = np.array(cmd.q)
+            self.dq = np.array(cmd.dq)
+
+    def _run(self):
+        seq = 0
+        nxt = time.monotonic()
+        while not self.stop.is_set():
+            with self.lock:
+                q, dq = self.q.copy(), self.dq.copy()
+            self.pub.put(m.RobotState(header=m.Header(stamp_ns=time.time_ns(), seq=seq), q=q, dq=dq,
+                                      gripper_width=0.08, ee_pose=matrix_to_pose(self.kin.fk(q, "tcp"))))
+            seq += 1
+            nxt += 0.004
+            time.sleep(max(0.0, nxt - time.monotonic()))
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(2)
+
+
+@pytest.fixture
+def driver(bus):
+    d = FakeDriver(bus)
+    yield d
+    d.close()
+
+
+def test_service_moves_on_commands_and_stops_when_they_stop(bus, driver, start_service):
+    statuses = bus.subscribe("control/status", m.ControlStatus, queue=64)
+    cmd_pub = bus.publisher("planner/command", m.MotionCommand)
+    estop_pub = bus.publisher("control/estop", m.Estop)
+    proc = start_service("services.control.service")
+    assert wait_for(lambda: statuses.latest() is not None, 30), proc.log()
+    T = driver.kin.fk(PANDA.q_home, "hand")
+    T[:3, 3] += [0.1, 0.2, -0.1]
+    pose = matrix_to_pose(T)
+
+    def send(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            now = time.time_ns()
+            cmd_pub.put(m.MotionCommand(header=m.Header(stamp_ns=now), mode="track_pose", target=pose,
+                                        deadline_ns=now + 200_000_000))
+            time.sleep(0.1)
+
+    send(1.5)
+    with driver.lock:
+        n_moving = len(driver.commands)
+        q_moved = driver.q.copy()
+    assert n_moving > 100, proc.log()  # about one JointCommand per state
+    assert np.max(np.abs(q_moved - PANDA.q_home)) > 0.05
+    assert wait_for(lambda: any(s.state == "moving" for s in statuses.drain()), 5)
+    # commands stop: the watchdog brakes the arm to standstill and says why
+    assert wait_for(lambda: (s := statuses.latest()) and s.state == "stopped" and "command_timeout" in s.reason, 5), proc.log()
+    with driver.lock:
+        assert np.allclose(driver.dq, 0.0)
+    # the stream the driver got stayed within the limits (every command, at its own period)
+    with driver.lock:
+        qs = np.array([c.q for c in driver.commands])
+    steps = np.abs(np.diff(qs, axis=0))
+    assert np.all(steps <= PANDA.v_max * 0.004 * 3 + 1e-9)  # no jump beyond three periods at full speed
+    # estop: engaged, it is reported, and commands do not move the arm
+    estop_pub.put(m.Estop(header=m.Header(stamp_ns=time.time_ns()), engage=True, reason="test"))
+    assert wait_for(lambda: (s := statuses.latest()) and s.state == "estop", 5), proc.log()
+    with driver.lock:
+        q_before = driver.q.copy()
+    send(0.5)
+    with driver.lock:
+        assert np.allclose(driver.q, q_before)
+    # bad commands are refused and counted
+    now = time.time_ns()
+    cmd_pub.put(m.MotionCommand(header=m.Header(stamp_ns=now), mode="track_pose",
+                                target=m.Pose(position=(3.0, 0.0, 0.5)), deadline_ns=now + 200_000_000))
+    assert wait_for(lambda: (s := statuses.latest()) and s.rejected >= 1, 5), proc.log()
+    assert proc.alive()
+
+
+def test_estop_cli_sends_an_estop(bus, zenoh_config_file, cell):
+    sub = bus.subscribe("control/estop", m.Estop, queue=16)
+    assert cli.estop_main(["--cell", cell, "--zenoh-config", str(zenoh_config_file), "--reason", "cli test"]) == 0
+    got = wait_for(lambda: sub.drain(), 3)
+    assert got and got[0].engage and got[0].reason == "cli test"
+    assert cli.main(["estop", "--release", "--cell", cell, "--zenoh-config", str(zenoh_config_file)]) == 0
+    got = wait_for(lambda: sub.drain(), 3)
+    assert got and not got[0].engage
