@@ -32,11 +32,10 @@ from common.robot.kinematics import PandaKinematics
 from common.robot.limits import PANDA, JointLimits
 
 __all__ = ["PathResult", "CartesianPath", "StateChecker", "interpolate", "straight_line_free",
-           "rrt_connect", "plan_joint_path", "cartesian_line"]
+           "shortcut", "rrt_connect", "plan_joint_path", "cartesian_line"]
 
 IsFree = Callable[[np.ndarray], bool]
 DEFAULT_STEP = 0.02  # rad: largest joint change between two checked states
-SIMPLIFY_SHARE = 0.3  # of rrt_connect's time limit, at most, for path simplification
 
 ou.setLogLevel(ou.LOG_WARN)  # OMPL's Info lines on every solve would flood the service logs
 
@@ -126,14 +125,39 @@ def _path_free(path: np.ndarray, is_free: IsFree, step: float) -> bool:
                      is_free)
 
 
-def rrt_connect(q0: np.ndarray, q1: np.ndarray, is_free: IsFree, time_limit: float = 0.1,
-                limits: JointLimits = PANDA, step: float = DEFAULT_STEP, simplify: bool = True,
-                seed: int | None = None) -> PathResult:
-    """Plan q0 -> q1 with OMPL's RRT-Connect within `time_limit` seconds, simplification included.
+def shortcut(path: np.ndarray, is_free: IsFree, step: float = DEFAULT_STEP,
+             deadline: float | None = None) -> np.ndarray:
+    """Drop waypoints of a free path (K, 7) while the straight line past them stays free.
 
-    `seed` seeds OMPL's (process-wide) random generator for a reproducible run. The returned
-    path is re-checked at `step` before it is reported as a success; that check comes on top
-    of the time limit (a few ms with the sphere model).
+    Greedy from the start: from each kept waypoint, jump to the farthest later waypoint that is
+    reachable in a straight line. Stops improving (returning what it has, still valid) at
+    `deadline` (time.perf_counter() seconds). Used instead of OMPL's simplifier because that one
+    only looks at the clock between whole passes, which with a slow checker overran the planning
+    budget many times over.
+    """
+    kept = [0]
+    i = 0
+    last = len(path) - 1
+    while i < last:
+        nxt = i + 1
+        for j in range(last, i + 1, -1):
+            if deadline is not None and time.perf_counter() > deadline:
+                break
+            if straight_line_free(path[i], path[j], is_free, step):
+                nxt = j
+                break
+        kept.append(nxt)
+        i = nxt
+    return path[kept]
+
+
+def rrt_connect(q0: np.ndarray, q1: np.ndarray, is_free: IsFree, time_limit: float = 0.1,
+                limits: JointLimits = PANDA, step: float = DEFAULT_STEP,
+                simplify: bool = True) -> PathResult:
+    """Plan q0 -> q1 with OMPL's RRT-Connect within `time_limit` seconds, shortcutting included.
+
+    The returned path is re-checked at `step` before it is reported as a success; that check
+    comes on top of the time limit (a few ms with the sphere model).
     """
     start_time = time.perf_counter()
     deadline = start_time + time_limit
@@ -147,9 +171,6 @@ def rrt_connect(q0: np.ndarray, q1: np.ndarray, is_free: IsFree, time_limit: flo
         return result(False, empty, "invalid start")
     if not (limits.within(q1) and is_free(q1)):
         return result(False, empty, "invalid goal")
-    if seed is not None:
-        ou.RNG.setSeed(int(seed))
-
     space = ob.RealVectorStateSpace(7)
     bounds = ob.RealVectorBounds(7)
     for i in range(7):
@@ -170,29 +191,25 @@ def rrt_connect(q0: np.ndarray, q1: np.ndarray, is_free: IsFree, time_limit: flo
     status = setup.solve(max(deadline - time.perf_counter(), 1e-4))
     if not (bool(status) and setup.haveExactSolutionPath()):
         return result(False, empty, "timeout" if time.perf_counter() >= deadline else status.asString())
-    # Simplification (shortcutting) runs for as long as it is given: give it at most a share of
-    # the budget, so a quick plan stays quick.
-    budget = min(deadline - time.perf_counter(), SIMPLIFY_SHARE * time_limit)
-    if simplify and budget > 0:
-        setup.simplifySolution(budget)
     states = setup.getSolutionPath().getStates()
     path = np.array([[s[i] for i in range(7)] for s in states])
     path[0], path[-1] = q0, q1
+    if simplify:
+        path = shortcut(path, is_free, step, deadline)
     if not _path_free(path, is_free, step):
         return result(False, empty, "path failed re-check")
     return result(True, path, "planned")
 
 
 def plan_joint_path(q0: np.ndarray, q1: np.ndarray, is_free: IsFree, time_limit: float = 0.1,
-                    limits: JointLimits = PANDA, step: float = DEFAULT_STEP,
-                    seed: int | None = None) -> PathResult:
+                    limits: JointLimits = PANDA, step: float = DEFAULT_STEP) -> PathResult:
     """The straight joint-space line when it is free, else RRT-Connect in what time is left."""
     start = time.perf_counter()
     q0, q1 = np.asarray(q0, dtype=np.float64), np.asarray(q1, dtype=np.float64)
     if limits.within(q0) and limits.within(q1) and straight_line_free(q0, q1, is_free, step):
         return PathResult(True, np.stack([q0, q1]), time.perf_counter() - start, "straight")
     remaining = max(time_limit - (time.perf_counter() - start), 1e-4)
-    planned = rrt_connect(q0, q1, is_free, remaining, limits, step, seed=seed)
+    planned = rrt_connect(q0, q1, is_free, remaining, limits, step)
     return PathResult(planned.success, planned.path, time.perf_counter() - start, planned.status)
 
 

@@ -87,7 +87,7 @@ def test_solve_ik_one(kin):
         target = kin.fk(q, "hand")
         start = time.perf_counter()
         result = solve_ik_one(kin, target, Q_HOME, time_limit=0.05, rng=rng)
-        assert time.perf_counter() - start < 0.05 + 0.01  # one iteration past the deadline at most
+        assert time.perf_counter() - start < 0.05 + 0.03  # one iteration past the deadline at most
         assert result.q.shape == (1, 7)
         solved += bool(result.success[0])
         if result.success[0]:

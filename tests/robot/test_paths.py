@@ -9,7 +9,7 @@ from common.robot.collision import SphereModel
 from common.robot.kinematics import PandaKinematics
 from common.robot.limits import Q_HOME
 from common.robot.paths import (StateChecker, cartesian_line, interpolate, plan_joint_path,
-                                rrt_connect, straight_line_free)
+                                rrt_connect, shortcut, straight_line_free)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_rrt_connect_goes_around_an_obstacle(spheres):
     tcp_mid = spheres.kin.fk(Q_HOME, "tcp")[:3, 3]
     checker = StateChecker(spheres, clouds=(_ball(tcp_mid, 0.05),), clearance=0.01)
     assert checker(q0) and checker(q1) and not straight_line_free(q0, q1, checker)
-    result = plan_joint_path(q0, q1, checker, time_limit=2.0, seed=1)
+    result = plan_joint_path(q0, q1, checker, time_limit=2.0)
     assert result.success and result.status == "planned", result.status
     np.testing.assert_allclose(result.path[[0, -1]], [q0, q1])
     dense = np.concatenate([interpolate(a, b) for a, b in zip(result.path[:-1], result.path[1:])])
@@ -66,7 +66,7 @@ def test_rrt_connect_reports_failure_within_its_time_limit():
 
     q0, q1 = Q_HOME.copy(), Q_HOME.copy()
     q1[0] = 1.0
-    result = rrt_connect(q0, q1, wall, time_limit=0.2, seed=2)
+    result = rrt_connect(q0, q1, wall, time_limit=0.2)
     assert not result.success and result.path.shape == (0, 7)
     assert result.time < 0.2 + 0.1
     assert rrt_connect(q0, q1, lambda q: q[0] < 0.5, time_limit=0.2).status == "invalid goal"
@@ -87,3 +87,16 @@ def test_cartesian_line_down_to_a_grasp(spheres):
     far[:3, 3] = [1.5, 0.0, 0.5]  # out of reach
     failed = cartesian_line(kin, Q_HOME, T0, far, n=10)
     assert not failed.success and failed.reason
+
+
+def test_shortcut_drops_needless_waypoints():
+    def free(q: np.ndarray) -> bool:
+        return not (0.4 < q[0] < 0.6 and q[1] < 0.5)  # a block in the (q0, q1) plane
+
+    zig = np.zeros((6, 7))
+    zig[:, 0] = [0.0, 0.2, 0.3, 0.5, 0.7, 1.0]
+    zig[:, 1] = [0.0, 0.3, 0.6, 0.6, 0.3, 0.0]
+    short = shortcut(zig, free)
+    np.testing.assert_allclose(short[[0, -1]], zig[[0, -1]])
+    assert len(short) < len(zig)
+    assert all(straight_line_free(a, b, free) for a, b in zip(short[:-1], short[1:]))
