@@ -32,6 +32,7 @@ class SelectionConfig(_Section):
     standoff_m: float = Field(0.10, gt=0, le=0.3, description="standoff distance back along the grasp z (paper: 10 cm)")
     push_m: float = Field(0.05, ge=0, le=0.1, description="push into the object along z before closing (paper: 5 cm)")
     flip: bool = Field(True, description="also try every grasp turned 180 degrees about its z")
+    switch_margin: float = Field(0.03, ge=0, description="hysteresis: the previous choice ranks as if this much cheaper (ours; 0 = the paper)")
 
 
 class ChecksConfig(_Section):
@@ -40,16 +41,19 @@ class ChecksConfig(_Section):
     line_step_m: float = Field(0.015, gt=0, description="spacing of the IK'd points on the grasp line")
     ik_mode: Literal["batched", "paper"] = Field("batched", description="batched: one IK call for all candidates; paper: one at a time with a time limit (Trac-IK style)")
     paper_ik_time_s: float = Field(0.005, gt=0, description="time limit of one IK in paper mode (Trac-IK's default 5 ms)")
-    path_step_rad: float = Field(0.05, gt=0, description="joint step of the straight-line path check")
+    path_step_rad: float = Field(0.04, gt=0, description="joint step of the straight-line path check")
     rrt_time_s: float = Field(0.05, gt=0, description="RRT-Connect time limit when the straight line is blocked")
     max_rrt_per_tick: int = Field(1, ge=0, description="RRT-Connect calls allowed per tick")
     max_checked: int = Field(64, ge=1, description="candidates checked per tick (after IK) before giving up")
     ik_pos_tol_m: float = Field(1e-3, gt=0, description="IK position tolerance (planning needs mm, not microns)")
     ik_rot_tol_rad: float = Field(1e-2, gt=0, description="IK rotation tolerance")
-    ik_iters: int = Field(40, ge=1, description="damped-least-squares iterations per IK round")
-    ik_restarts: int = Field(1, ge=0, description="IK rounds from perturbed seeds for the failures")
+    ik_iters: int = Field(20, ge=1, description="damped-least-squares iterations per tick (anytime: unconverged targets go on from there next tick)")
+    ik_restarts: int = Field(0, ge=0, description="IK rounds from perturbed seeds for the failures, within the tick")
+    ik_fail_reseed: int = Field(3, ge=1, description="ticks a grasp may fail IK before it restarts from a perturbed seed")
     ik_chunk: int = Field(64, ge=0, description="candidates per batched IK call, cheapest first; the next batch only if none passed (0 = all in one call)")
-    use_table: bool = Field(True, description="reject configurations whose spheres touch the table")
+    use_table: bool = Field(True, description="reject configurations whose spheres come near the table")
+    table: tuple[float, float, float, float, float] = Field((-0.30, 1.00, -0.70, 0.70, 0.0), description="table top x_min, x_max, y_min, y_max, z in base (the sim's cell)")
+    table_clearance_m: float = Field(0.02, ge=0, description="arm-to-table clearance")
 
 
 class TaskConfig(_Section):

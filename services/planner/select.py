@@ -25,6 +25,11 @@ the printed text cannot be taken literally:
   ``|<q1, q2>|`` because q and -q are one rotation (`common.geometry.pose_distance`). With no
   previous choice the w_prev term is 0. Weights as the paper: w_s = 1, w_q = 0.1, w_home = 5,
   w_prev = 5; s_min = 0.5 is ours (the paper gives no value).
+- Hysteresis (ours): the previous choice (same grasp id, same flip) is ranked as if it cost
+  ``switch_margin`` (0.03) less. The refinement moves every grasp by up to 2 cm a frame, so two
+  near-identical grasps trade places on the w_prev term alone; without the margin the chosen id
+  changes several times a second while the hand is still. A turned object changes the cost by
+  far more than the margin, so the robot still re-chooses (bench: switch_after_rotation).
 - Then, in cost order, the first candidate that passes every check is chosen:
   1. IK of the standoff (hand frame). ``ik_mode="batched"``: one `solve_ik` call for all
      candidates at once, seeded from the current configuration, and for grasps seen before from
@@ -65,6 +70,7 @@ class SelectionWeights:
     standoff_m: float = 0.10
     push_m: float = 0.05
     flip: bool = True
+    switch_margin: float = 0.03
 
 
 def translate_z(T: np.ndarray, dz: float) -> np.ndarray:
@@ -184,13 +190,14 @@ class Selection:
 
 def select_grasp(grasps: np.ndarray, scores: np.ndarray, prev: np.ndarray | None,
                  home: np.ndarray | None, weights: SelectionWeights | None = None, *,
-                 ids: np.ndarray | None = None,
+                 ids: np.ndarray | None = None, prev_key: tuple[int, bool] | None = None,
                  checker: FeasibilityChecker | None = None) -> Selection:
     """Choose the grasp to approach: flip, standoff, cost, then the checks in cost order.
 
     grasps (N, 4, 4) hand poses at closing in base; scores (N,); prev the previous chosen
-    standoff (4, 4) or None; home the hand pose at home (4, 4) or None. Without a checker the
-    cheapest candidate is returned unchecked (cost-only use, tests).
+    standoff (4, 4) or None; home the hand pose at home (4, 4) or None; prev_key the (id,
+    flipped) of the previous choice, which gets the ``switch_margin`` hysteresis. Without a
+    checker the cheapest candidate is returned unchecked (cost-only use, tests).
     """
     w = weights or SelectionWeights()
     cands = make_candidates(grasps, scores, ids, w)
@@ -198,6 +205,9 @@ def select_grasp(grasps: np.ndarray, scores: np.ndarray, prev: np.ndarray | None
         return Selection(None, None, False, None, None, None, None, None, None, None, None, None, 0, 0, 0,
                          {"no_grasps": 1})
     cost = grasp_cost(cands.standoff, cands.score, prev, home, w)
+    if prev_key is not None and w.switch_margin > 0:
+        same = (cands.ids == prev_key[0]) & (cands.flipped == prev_key[1])
+        cost = cost - w.switch_margin * same
     order = np.argsort(cost, kind="stable")
     if checker is None:
         i = int(order[0])
@@ -231,16 +241,19 @@ class CheckParams:
     line_step_m: float = 0.015
     ik_mode: IKMode = "batched"
     paper_ik_time_s: float = 0.005
-    path_step_rad: float = 0.05
+    path_step_rad: float = 0.04
     rrt_time_s: float = 0.05
     max_rrt_per_tick: int = 1
     max_checked: int = 64
     ik_pos_tol_m: float = 1e-3
     ik_rot_tol_rad: float = 1e-2
-    ik_iters: int = 40
-    ik_restarts: int = 1
+    ik_iters: int = 20
+    ik_restarts: int = 0
+    ik_fail_reseed: int = 3
     ik_chunk: int = 64
     use_table: bool = True
+    table: tuple[float, float, float, float, float] = (-0.30, 1.00, -0.70, 0.70, 0.0)
+    table_clearance_m: float = 0.02
 
 
 class SeedBank:
@@ -251,7 +264,7 @@ class SeedBank:
     grasp set is clustered, so the solution of a nearby pose is a seed a few iterations away.
     """
 
-    def __init__(self, size: int = 256, w_rot: float = 0.5):
+    def __init__(self, size: int = 2048, w_rot: float = 0.5):
         self.size, self.w_rot = size, w_rot
         self.p = np.zeros((0, 3))
         self.quat = np.zeros((0, 4))
@@ -280,17 +293,32 @@ class SeedBank:
         return self.Q[np.argmin(dp + self.w_rot * dq, axis=1)]
 
 
-def _canonical_standoffs() -> np.ndarray:
-    """Hand poses in the handover zone looking forward, sideways and down, four rolls each."""
-    from common.geometry import make_transform, rot_axis
+def _gripper_samples() -> np.ndarray:
+    """Corners and centres of the open gripper's palm and finger boxes, in the hand frame."""
+    from common.robot.gripper import gripper_boxes
 
     out = []
-    base_R = rot_axis("y", np.pi / 2)  # z forward (+x), x down
-    for yaw, pitch in ((0.0, 0.0), (0.0, 0.5), (0.0, -0.5), (0.6, 0.0), (-0.6, 0.0), (0.0, np.pi / 2)):
-        for roll in (0.0, np.pi / 2, np.pi, -np.pi / 2):
-            R = rot_axis("z", yaw) @ rot_axis("y", pitch) @ base_R @ rot_axis("z", roll)
-            out.append(make_transform(R, [0.45, 0.0, 0.42]))
-    return np.stack(out)
+    for box in gripper_boxes():
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+        out.append(box.center + corners * box.half_extents)
+        out.append(box.center[None])
+    return np.concatenate(out)
+
+
+_GRIPPER_SAMPLES = _gripper_samples()
+
+
+class _Validity:
+    """A state checker for common.robot.paths: one q -> bool, and ``batch`` for a segment."""
+
+    def __init__(self, checker: RobotChecker, clearance: float):
+        self.checker, self.clearance = checker, clearance
+
+    def batch(self, Q: np.ndarray) -> np.ndarray:
+        return self.checker.valid(Q, self.clearance)
+
+    def __call__(self, q: np.ndarray) -> bool:
+        return bool(self.checker.valid(np.asarray(q, dtype=np.float64)[None], self.clearance)[0])
 
 
 class RobotChecker:
@@ -309,24 +337,62 @@ class RobotChecker:
         self.spheres = spheres or SphereModel(self.kin)
         self.q = np.array(self.kin.limits.q_home, dtype=np.float64)
         self.hand = np.zeros((0, 3))
+        self._tree = None
+        self.index = None
+        self.table = None
+        if self.p.use_table:
+            from common.robot.collision import Box
+
+            x0, x1, y0, y1, top = self.p.table
+            self.table = Box(np.array([(x0 + x1) / 2, (y0 + y1) / 2, top - 0.02]),
+                             np.array([(x1 - x0) / 2, (y1 - y0) / 2, 0.02]))
         self._seeds: dict[tuple[int, bool], np.ndarray] = {}
+        self._fails: dict[tuple[int, bool], int] = {}
         self.last_ik_s = 0.0
         self._rng = np.random.default_rng(0)
         self.bank = SeedBank()
         self._prime_bank()
 
-    def _prime_bank(self) -> None:
-        from common.robot.ik import solve_ik_one
+    def _prime_bank(self, n: int = 40000) -> None:
+        """Seed the bank with well-conditioned configurations whose hand is in the handover zone.
 
-        for T in _canonical_standoffs():
-            res = solve_ik_one(self.kin, T, self.q, frame="hand", pos_tol=self.p.ik_pos_tol_m,
-                               rot_tol=self.p.ik_rot_tol_rad, time_limit=0.05, rng=self._rng)
-            if bool(res.success[0]):
-                self.bank.add(T, res.q)
+        Built by forward kinematics, not IK: random configurations in the "natural" region of the
+        arm (shoulder and elbow up, base, upper-arm and forearm rotations moderate, as at home;
+        the wrist and flange free; a quarter anywhere), kept where the hand lies in front of the robot at handover
+        height pointing away from the base, away from singularities (manipulability), and not in
+        self collision. Seeds there give solutions that look like home, not the wrapped-around
+        ones a uniform seed finds (which swing through the table on the way); and a
+        damped-least-squares step from a near-singular seed can throw the arm far off.
+        """
+        rng = np.random.default_rng(1)
+        lo = np.array([-1.2, -0.6, -0.8, -2.9, -1.0, 0.3, -2.8])
+        hi = np.array([1.2, 1.3, 0.8, -0.7, 1.0, 3.6, 2.8])
+        lim = self.kin.limits
+        # a quarter anywhere in the limits: where only a wrapped solution exists, IK can still
+        # find it (the path check then decides whether the arm can get there)
+        n_any = n // 4
+        Q = np.concatenate([rng.uniform(lo, hi, (n - n_any, 7)),
+                            rng.uniform(lim.q_min + 0.1, lim.q_max - 0.1, (n_any, 7))])
+        T, J = self.kin.fk_jacobian_batch(Q, "hand")
+        p = T[:, :3, 3]
+        zone = (p[:, 0] > 0.2) & (p[:, 0] < 0.8) & (np.abs(p[:, 1]) < 0.45) & (p[:, 2] > 0.15) & (p[:, 2] < 0.8)
+        manip = np.sqrt(np.clip(np.linalg.det(J @ np.swapaxes(J, 1, 2)), 0.0, None))
+        # handover standoffs approach from the robot's side: the hand's z points away from the base
+        radial = p[:, :2] / np.maximum(np.linalg.norm(p[:, :2], axis=1, keepdims=True), 1e-9)
+        outward = np.einsum("ni,ni->n", T[:, :2, 2], radial) > 0.0
+        ok = zone & outward & (manip > 0.05)
+        ok[ok] &= ~self.spheres.self_collision_batch(Q[ok])
+        idx = np.flatnonzero(ok)
+        idx = rng.choice(idx, size=min(self.bank.size, len(idx)), replace=False)
+        self.bank.add(T[idx], Q[idx])
 
     def update(self, q_current: np.ndarray, hand_points: np.ndarray) -> None:
+        from common.robot.collision import PointIndex
+
         self.q = np.asarray(q_current, dtype=np.float64).reshape(7)
         self.hand = np.asarray(hand_points, dtype=np.float64).reshape(-1, 3)
+        self.index = PointIndex(self.hand)
+        self._tree = self.index.tree
 
     # -- pieces, each usable alone (tests, bench) --
 
@@ -335,16 +401,16 @@ class RobotChecker:
         Q = np.asarray(Q, dtype=np.float64).reshape(-1, 7)
         if not len(self.hand):
             return np.full(len(Q), np.inf)
-        d = self.spheres.signed_distance_batch(Q, self.hand)
-        return np.asarray(d, dtype=np.float64).reshape(len(Q))
+        return np.asarray(self.spheres.signed_distance_batch(Q, self.index), dtype=np.float64).reshape(len(Q))
 
     def valid(self, Q: np.ndarray, clearance: float) -> np.ndarray:
+        """(K,) within the joint limits, ``clearance`` from the hand, off the table, no self-collision."""
         Q = np.asarray(Q, dtype=np.float64).reshape(-1, 7)
         ok = self.kin.limits.within(Q) & (self.clearance(Q) >= clearance)
-        if self.p.use_table and hasattr(self.spheres, "table_ok"):
-            ok &= np.asarray(self.spheres.table_ok(Q), dtype=bool)
-        if hasattr(self.spheres, "self_collision_free"):
-            ok &= np.asarray(self.spheres.self_collision_free(Q), dtype=bool)
+        if self.table is not None and ok.any():
+            ok &= self.spheres.table_distance_batch(Q, self.table) >= self.p.table_clearance_m
+        if ok.any():
+            ok &= ~self.spheres.self_collision_batch(Q)
         return ok
 
     def ik_batch(self, targets: np.ndarray, keys: list[tuple[int, bool]]) -> tuple[np.ndarray, np.ndarray]:
@@ -356,12 +422,30 @@ class RobotChecker:
             s = self._seeds.get(k)
             if s is not None:
                 seeds[r] = s
+            elif self._fails.get(k, 0) >= self.p.ik_fail_reseed:
+                # stuck from its usual seeds for a few ticks: shake it out of the local minimum
+                seeds[r] = self.kin.limits.clip(seeds[r] + self._rng.normal(0.0, 0.4, 7))
         t0 = time.perf_counter()
         res = solve_ik(self.kin, targets, seeds, frame="hand", pos_tol=self.p.ik_pos_tol_m,
                        rot_tol=self.p.ik_rot_tol_rad, max_iters=self.p.ik_iters,
                        restarts=self.p.ik_restarts, rng=self._rng)
         self.last_ik_s = time.perf_counter() - t0
         ok = np.asarray(res.success, dtype=bool)
+        # anytime IK: a target that did not converge keeps its progress as next tick's seed (the
+        # same grasp id comes back, moved by millimetres), until it failed ik_fail_reseed ticks
+        for r, k in enumerate(keys):
+            if ok[r]:
+                self._seeds[k] = res.q[r]
+                self._fails.pop(k, None)
+            else:
+                n_fail = self._fails.get(k, 0) + 1
+                self._fails[k] = n_fail
+                if n_fail < self.p.ik_fail_reseed:
+                    self._seeds[k] = res.q[r]
+                else:
+                    self._seeds.pop(k, None)
+                    if n_fail > 2 * self.p.ik_fail_reseed:
+                        self._fails[k] = 0
         if ok.any():
             idx = np.flatnonzero(ok)[:: max(1, int(ok.sum()) // 16)]  # a few per tick keep it fresh
             self.bank.add(targets[idx], res.q[idx])
@@ -382,43 +466,63 @@ class RobotChecker:
         return np.asarray(res.q, dtype=np.float64).reshape(7)
 
     def joint_path(self, q_goal: np.ndarray, rrt_left: int) -> tuple[np.ndarray | None, str]:
-        """Straight line first; RRT-Connect if blocked and allowed. (path, kind) or (None, reason)."""
+        """Straight line first; RRT-Connect if blocked and allowed. (path, kind) or (None, reason).
+
+        The path keeps the standoff clearance from the hand, or, when the arm is already closer
+        than that (tracking a hand that came nearer), never gets closer than it is now.
+        """
         from common.robot import paths
 
-        n = max(2, int(np.ceil(np.max(np.abs(q_goal - self.q)) / self.p.path_step_rad)) + 1)
-        line = self.q[None] + np.linspace(0.0, 1.0, n)[:, None] * (q_goal - self.q)[None]
-        if bool(np.all(self.valid(line, self.p.standoff_clearance_m))):
-            return line, "straight"
+        need = self.p.standoff_clearance_m
+        if len(self.hand):
+            need = max(0.0, min(need, float(self.clearance(self.q[None])[0]) - 0.005))
+        checker = _Validity(self, need)
+        if paths.straight_line_free(self.q, q_goal, checker, step=self.p.path_step_rad):
+            return np.stack([self.q, q_goal]), "straight"
         if rrt_left <= 0:
             return None, "path_blocked"
-        path = paths.rrt_connect(
-            self.q, q_goal, lambda q: bool(self.valid(q[None], self.p.standoff_clearance_m)[0]),
-            time_limit=self.p.rrt_time_s,
-        )
-        if path is None:
+        res = paths.rrt_connect(self.q, q_goal, checker, time_limit=self.p.rrt_time_s,
+                                step=self.p.path_step_rad)
+        if not res.success:
             return None, "path_blocked"
-        return np.asarray(path, dtype=np.float64), "rrt"
+        return np.asarray(res.path, dtype=np.float64), "rrt"
 
     def grasp_line(self, standoff: np.ndarray, pushed: np.ndarray, q_standoff: np.ndarray) -> np.ndarray | None:
-        """IK'd straight Cartesian line standoff -> pushed grasp, clear of the hand; None if not."""
-        from common.robot.ik import solve_ik
+        """Joint samples (L, 7) of the straight Cartesian line standoff -> pushed grasp; None if not.
 
+        Walked by resolved rate from the standoff solution (damped pseudo-inverse steps of at most
+        ``line_step_m``, two corrections each, on single-configuration pinocchio Jacobians): the
+        line is short and starts solved, so this is far cheaper than a batched IK of each sample,
+        and continuous by construction (no IK branch switch half way). Every sample must stay
+        within the joint limits, reach its pose, and keep ``line_clearance_m`` from the hand.
+        """
+        kin, p = self.kin, self.p
         length = float(np.linalg.norm(pushed[:3, 3] - standoff[:3, 3]))
-        n = max(2, int(np.ceil(length / self.p.line_step_m)) + 1)
-        s = np.linspace(0.0, 1.0, n)[1:]
-        targets = np.repeat(standoff[None], len(s), axis=0)
-        targets[:, :3, 3] = standoff[:3, 3] + s[:, None] * (pushed[:3, 3] - standoff[:3, 3])
-        # seeded from the standoff solution: the line is short, so each point is a small step
-        res = solve_ik(self.kin, targets, np.repeat(q_standoff[None], len(s), axis=0), frame="hand",
-                       pos_tol=self.p.ik_pos_tol_m, rot_tol=self.p.ik_rot_tol_rad,
-                       max_iters=self.p.ik_iters, restarts=0)
-        if not bool(np.all(res.success)):
+        n = max(2, int(np.ceil(length / p.line_step_m)) + 1)
+        R_goal = standoff[:3, :3]
+        q = np.array(q_standoff, dtype=np.float64)
+        out = [q.copy()]
+        lam = 1e-4
+        for s in np.linspace(0.0, 1.0, n)[1:]:
+            target = standoff[:3, 3] + s * (pushed[:3, 3] - standoff[:3, 3])
+            for _ in range(3):
+                T = kin.fk(q, "hand")
+                e = np.empty(6)
+                e[:3] = target - T[:3, 3]
+                Rerr = R_goal @ T[:3, :3].T
+                e[3:] = 0.5 * np.array([Rerr[2, 1] - Rerr[1, 2], Rerr[0, 2] - Rerr[2, 0], Rerr[1, 0] - Rerr[0, 1]])
+                if np.linalg.norm(e[:3]) < p.ik_pos_tol_m and np.linalg.norm(e[3:]) < p.ik_rot_tol_rad:
+                    break
+                J = kin.jacobian(q, "hand")
+                q = q + J.T @ np.linalg.solve(J @ J.T + lam * np.eye(6), e)
+            if not bool(kin.limits.within(q)):
+                return None
+            out.append(q.copy())
+        T = kin.fk(q, "hand")
+        if np.linalg.norm(T[:3, 3] - pushed[:3, 3]) > 2 * p.ik_pos_tol_m:
             return None
-        Q = np.vstack([q_standoff[None], np.asarray(res.q, dtype=np.float64)])
-        # a continuous line: no joint may jump between samples (a branch switch of the IK)
-        if np.max(np.abs(np.diff(Q, axis=0))) > 0.3:
-            return None
-        if not bool(np.all(self.valid(Q, self.p.line_clearance_m))):
+        Q = np.stack(out)
+        if not bool(np.all(self.valid(Q, p.line_clearance_m))):
             return None
         return Q
 
@@ -440,17 +544,15 @@ class RobotChecker:
 
         keys = [cands.key(i) for i in range(len(cands))]
         order = np.asarray(order, dtype=np.int64)
-        # cheap vectorised gripper-box tests first, so IK is spent only where it can matter:
-        # the gripper at the standoff must already keep the clearance, and at the grasp it must
-        # not be inside the hand
-        if len(self.hand):
-            from common.robot.gripper import gripper_collision, gripper_min_distance
-
-            far = gripper_min_distance(cands.standoff[order], self.hand) >= self.p.standoff_clearance_m
-            free = ~gripper_collision(cands.grasp[order], self.hand)
+        # a cheap necessary test first, so IK is spent only where it can matter: sample points of
+        # the open gripper (box corners and centres) at each standoff must already keep the
+        # clearance from the hand (a sample that is too close proves the gripper is)
+        if self._tree is not None:
+            pts = np.einsum("mij,kj->mki", cands.standoff[order, :3, :3], _GRIPPER_SAMPLES) + cands.standoff[order, None, :3, 3]
+            d, _ = self._tree.query(pts.reshape(-1, 3), k=1, distance_upper_bound=self.p.standoff_clearance_m)
+            far = np.isinf(d).reshape(len(order), -1).all(axis=1)
             reject("standoff_clearance", int((~far).sum()))
-            reject("gripper_collision", int((far & ~free).sum()))
-            order = order[far & free]
+            order = order[far]
 
         n_ik_ok, checked, rrt_left = 0, 0, self.p.max_rrt_per_tick
         chunk = self.p.ik_chunk if self.p.ik_chunk > 0 else max(1, len(order))
@@ -459,8 +561,6 @@ class RobotChecker:
             if self.p.ik_mode == "batched":
                 Q, ok = self.ik_batch(cands.standoff[part], [keys[i] for i in part])
                 n_ik_ok += int(ok.sum())
-                for r in np.flatnonzero(ok):
-                    self._seeds[keys[part[r]]] = Q[r]
             for r, i in enumerate(part):
                 i = int(i)
                 if checked >= self.p.max_checked:
@@ -482,6 +582,9 @@ class RobotChecker:
                 if not bool(self.valid(q_s[None], self.p.standoff_clearance_m)[0]):
                     reject("standoff_clearance")
                     continue
+                if not self.gripper_clear(cands.grasp[i]):
+                    reject("gripper_collision")
+                    continue
                 line = self.grasp_line(cands.standoff[i], cands.pushed[i], q_s)
                 if line is None:
                     reject("line_blocked")
@@ -500,6 +603,8 @@ class RobotChecker:
     def _trim_seeds(self) -> None:
         if len(self._seeds) > 4096:  # grasp ids keep coming: forget the oldest
             self._seeds = dict(list(self._seeds.items())[-2048:])
+        if len(self._fails) > 4096:
+            self._fails = dict(list(self._fails.items())[-2048:])
 
 
 # --- helpers for the service -------------------------------------------------------------------

@@ -1,0 +1,258 @@
+"""One planner tick, without the bus: messages in, a MotionCommand (and maybe a TaskStatus) out.
+
+Where it sits: `services/planner/service.py` reads the latest grasping/grasps,
+perception/clouds, robot/state and sim/episode messages and calls `Planner.tick` at the loop
+rate; it publishes what comes back. Everything between is here, so that tests and
+`bench/planner.py` can drive the planner with hand-built messages and a fake clock:
+
+1. freshness (DESIGN deadlines on the clock in use: clouds and grasps 0.3 s, robot state 20 ms;
+   anything stamped more than 5 ms in the future is refused and counted);
+2. grasp selection (`select.select_grasp` with the Panda checks of `select.RobotChecker`) while
+   the robot is not executing a grasp, biased to the previous choice;
+3. the task model (`task.TaskModel`) on an `Observation` of it all;
+4. the command of the chosen action, with the hand points (downsampled) as obstacles for
+   control's collision policy and a 200 ms deadline.
+
+The grasp the robot commits to is frozen when the grasp starts (control's grasp_line is open
+loop): its pushed-in pose is the grasp_line target and its standoff the retreat pose, also the
+pose `Recover` backs off to when the gripper closed on nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from common import messages as m
+from common.geometry import matrix_to_pose, pose_to_matrix
+from common.robot.gripper import HAND_TCP_OFFSET
+from services.planner.config import PlannerConfig
+from services.planner.select import RobotChecker, Selection, clear_pose, pose_error, select_grasp
+from services.planner.task import Decision, Observation, TaskModel
+
+log = logging.getLogger(__name__)
+
+
+class _Counts:
+    """Stand-in for `Service.metrics` when the planner runs outside a service (tests, bench)."""
+
+    def __init__(self) -> None:
+        self.counters: dict[str, int] = {}
+        self.future_stamp_max_ms = 0.0
+
+    def count(self, name: str, n: int = 1) -> None:
+        self.counters[name] = self.counters.get(name, 0) + n
+
+    def future_stamp(self, ahead_ms: float) -> None:
+        self.future_stamp_max_ms = max(self.future_stamp_max_ms, ahead_ms)
+
+    def latency_ms(self, value: float) -> None:
+        pass
+
+
+def subsample(points: np.ndarray, n: int) -> np.ndarray:
+    """At most n rows of points, evenly strided (deterministic, keeps the cloud's extent)."""
+    points = np.asarray(points)
+    if len(points) <= n:
+        return points
+    idx = np.linspace(0, len(points) - 1, n).round().astype(np.int64)
+    return points[idx]
+
+
+@dataclass(frozen=True)
+class Latched:
+    grasp_id: int
+    flipped: bool
+    score: float
+    pushed: np.ndarray
+    standoff: np.ndarray
+
+
+@dataclass(frozen=True)
+class TickResult:
+    command: m.MotionCommand
+    status: m.TaskStatus | None
+    decision: Decision
+    selection: Selection | None
+    fresh: dict[str, bool]
+
+
+class Planner:
+    """The planner's state across ticks: task model, previous choice, latched grasp, IK seeds."""
+
+    def __init__(self, config: PlannerConfig | None = None, checker: RobotChecker | None = None,
+                 metrics=None):
+        self.config = config or PlannerConfig()
+        self.metrics = metrics or _Counts()
+        self.weights = self.config.weights()
+        self.checker = checker or RobotChecker(self.config.check_params())
+        self.kin = self.checker.kin
+        q_home = np.asarray(self.kin.limits.q_home, dtype=np.float64)
+        self.q_home = q_home
+        self.home_hand = self.kin.fk(q_home, "hand")
+        tcp_home = self.kin.fk(q_home, "tcp")
+        self.drop_pose = tcp_home.copy()
+        if self.config.drop_position is not None:
+            self.drop_pose[:3, 3] = self.config.drop_position
+        self.task = TaskModel(self.config.task_params())
+        self.reset()
+
+    def reset(self) -> None:
+        """A new episode: forget the task, the previous choice and the latched grasp."""
+        self.task.reset()
+        self.prev_standoff: np.ndarray | None = None
+        self.prev_key: tuple[int, bool] | None = None
+        self.selection: Selection | None = None
+        self.latched: Latched | None = None
+        self._last_status: tuple | None = None
+        self._rrt_path: tuple[tuple[int, bool], np.ndarray] | None = None
+        self._seq = 0
+
+    # -- freshness --
+
+    def _fresh(self, msg: m.Message | None, deadline_s: float, name: str, now_ns: int) -> bool:
+        if msg is None:
+            return False
+        age_s = (now_ns - msg.header.stamp_ns) * 1e-9
+        if age_s < -self.config.future_tolerance_s:
+            self.metrics.future_stamp(-age_s * 1e3)
+            self.metrics.count(f"future_{name}")
+            return False
+        if age_s > deadline_s:
+            self.metrics.count(f"stale_{name}")
+            return False
+        return True
+
+    # -- the tick --
+
+    def tick(self, now_ns: int, grasps: m.GraspSet | None, clouds: m.HandObjectClouds | None,
+             state: m.RobotState | None, episode: list[m.EpisodeEvent] | tuple = ()) -> TickResult:
+        cfg = self.config
+        for ev in episode:
+            if ev.event == "start":
+                log.info("episode %s (%s) started: task reset", ev.scenario, ev.object)
+                self.reset()
+
+        fresh = {
+            "robot": self._fresh(state, cfg.robot_deadline_s, "robot_state", now_ns),
+            "clouds": self._fresh(clouds, cfg.vision_deadline_s, "clouds", now_ns),
+            "grasps": self._fresh(grasps, cfg.vision_deadline_s, "grasps", now_ns),
+        }
+        vision_fresh = fresh["clouds"] and fresh["grasps"]
+        hand = np.zeros((0, 3), np.float32) if clouds is None else np.asarray(clouds.hand_points)
+        hand_visible = clouds is not None and len(hand) >= cfg.min_hand_points
+        obstacles = subsample(hand, cfg.max_obstacle_points).astype(np.float32, copy=False)
+
+        q = None if state is None else np.asarray(state.q, dtype=np.float64)
+        T_hand = None if q is None else self.kin.fk(q, "hand")
+        busy = self.task.mem.grasp_active or (state is not None and state.grasped)
+
+        # grasp selection: only on fresh inputs, and not while a grasp is being executed
+        sel: Selection | None = None
+        if fresh["robot"] and vision_fresh and hand_visible and not busy and len(grasps.poses):
+            self.checker.update(q, subsample(hand, cfg.max_check_points))
+            sel = select_grasp(np.asarray(grasps.poses), np.asarray(grasps.scores), self.prev_standoff,
+                               self.home_hand, self.weights, ids=np.asarray(grasps.ids),
+                               prev_key=self.prev_key, checker=self.checker)
+            if sel.found:
+                self.prev_standoff, self.prev_key = sel.standoff, sel.key
+            else:
+                for reason, n in sel.rejected.items():
+                    self.metrics.count(f"rejected_{reason}", n)
+        self.selection = sel
+
+        obs = self._observation(now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q)
+        decision = self.task.tick(obs)
+        if decision.latch_grasp and sel is not None and sel.found:
+            self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, sel.pushed, sel.standoff)
+
+        command = self._command(now_ns, decision, sel, clouds, obstacles, T_hand)
+        status = self._status(now_ns, decision, sel)
+        return TickResult(command, status, decision, sel, fresh)
+
+    def _observation(self, now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q):
+        standoff = None
+        if self.task.mem.grasp_active and self.latched is not None:
+            standoff = self.latched.standoff
+        elif sel is not None and sel.found:
+            standoff = sel.standoff
+        s_err = r_err = retreat_err = drop_err = home_err = None
+        if T_hand is not None:
+            if standoff is not None:
+                s_err, r_err = pose_error(T_hand, standoff)
+            if self.latched is not None:
+                retreat_err = pose_error(T_hand, self.latched.standoff)[0]
+            drop_err = float(np.linalg.norm(pose_to_matrix(state.ee_pose)[:3, 3] - self.drop_pose[:3, 3]))
+            home_err = float(np.max(np.abs(q - self.q_home)))
+        palm = None if clouds is None else clouds.palm.position
+        return Observation(
+            now_ns=now_ns, robot_fresh=fresh["robot"], vision_fresh=vision_fresh, hand_visible=hand_visible,
+            palm_position=palm, palm_stamp_ns=None if clouds is None else clouds.header.stamp_ns,
+            has_grasp=sel is not None and sel.found,
+            standoff_pos_err_m=s_err, standoff_rot_err_rad=r_err, retreat_err_m=retreat_err,
+            drop_err_m=drop_err, home_err_rad=home_err,
+            gripper_width_m=0.0 if state is None else float(state.gripper_width),
+            grasped=False if state is None else bool(state.grasped),
+        )
+
+    def _command(self, now_ns, decision: Decision, sel, clouds, obstacles, T_hand) -> m.MotionCommand:
+        cfg, intent = self.config, decision.intent
+        mode, target, retreat, path, grasp_id = intent.mode, None, None, None, None
+        if intent.target == "standoff" and sel is not None and sel.found:
+            target, grasp_id = sel.standoff, sel.grasp_id
+            if sel.path_kind == "rrt":
+                # the straight line is blocked: follow the checked path, the same one every tick
+                # while it stays blocked, so control is not handed a new random path each time
+                if self._rrt_path is None or self._rrt_path[0] != sel.key:
+                    self._rrt_path = (sel.key, sel.path)
+                mode, path = "follow_path", self._rrt_path[1]
+            else:
+                self._rrt_path = None
+        elif intent.target == "grasp" and self.latched is not None:
+            target, retreat, grasp_id = self.latched.pushed, self.latched.standoff, self.latched.grasp_id
+        elif intent.target == "retreat" and self.latched is not None:
+            target, grasp_id = self.latched.standoff, self.latched.grasp_id
+        elif intent.target == "clear" and clouds is not None:
+            target = clear_pose(np.asarray(clouds.object_points), np.asarray(clouds.hand_points),
+                                toward=np.array([0.0, 0.0, 0.0]), distance_m=cfg.track_distance_m,
+                                clearance_m=cfg.checks.standoff_clearance_m + 0.05)
+        elif intent.target == "drop" and cfg.drop_position is not None and T_hand is not None:
+            mode = "track_pose"
+            # keep the current orientation; put the tcp (not the hand frame) on the drop position
+            target = T_hand.copy()
+            target[:3, 3] = self.drop_pose[:3, 3] - HAND_TCP_OFFSET * T_hand[:3, 2]
+        if mode in ("track_pose", "grasp_line") and target is None:
+            mode = "hold"  # nothing to go to this tick: stop rather than guess
+        self._seq += 1
+        return m.MotionCommand(
+            header=m.Header(stamp_ns=now_ns, seq=self._seq, frame_id="base"),
+            mode=mode,
+            target=None if target is None else matrix_to_pose(target),
+            retreat=None if retreat is None else matrix_to_pose(retreat),
+            path=None if path is None else np.ascontiguousarray(path, dtype=np.float64),
+            gripper=intent.gripper,
+            obstacles=obstacles if len(obstacles) else None,
+            deadline_ns=now_ns + int(cfg.command_deadline_s * 1e9),
+            grasp_id=grasp_id,
+        )
+
+    def _status(self, now_ns, decision: Decision, sel) -> m.TaskStatus | None:
+        if self.latched is not None and decision.action in ("grasp", "retreat", "recover", "drop", "release"):
+            gid, score = self.latched.grasp_id, self.latched.score
+        elif sel is not None and sel.found:
+            gid, score = sel.grasp_id, sel.score
+        else:
+            gid, score = None, None
+        reason = decision.reason
+        if sel is not None and not sel.found and sel.rejected:
+            reason += " (" + ", ".join(f"{k} {v}" for k, v in sorted(sel.rejected.items())) + ")"
+        key = (decision.action, gid, decision.attempts)
+        if key == self._last_status:
+            return None
+        self._last_status = key
+        return m.TaskStatus(
+            header=m.Header(stamp_ns=now_ns, frame_id="base"), state=decision.action, grasp_id=gid,
+            grasp_score=score, attempts=decision.attempts, reason=reason[:256],
+        )

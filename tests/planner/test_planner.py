@@ -1,0 +1,164 @@
+"""One planner tick on messages: freshness, selection, commands, status, and the feasibility checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from services.planner.config import PlannerConfig
+from services.planner.planner import Planner
+from services.planner.select import CheckParams, RobotChecker, make_candidates, select_grasp
+from tests.planner import scene
+
+MS = 1_000_000
+T0 = 10**12
+
+
+@pytest.fixture(scope="module")
+def shared_checker():
+    return RobotChecker(CheckParams())
+
+
+@pytest.fixture
+def planner(shared_checker):
+    shared_checker._seeds.clear()
+    return Planner(PlannerConfig(), checker=shared_checker)
+
+
+def run(planner, n, t0=T0, dt_ms=66, q=None, **kw):
+    q = planner.q_home if q is None else q
+    out, t = None, t0
+    for _ in range(n):
+        out = planner.tick(t, scene.grasp_set(t), scene.clouds(t), scene.robot_state(t, q, planner.kin), **kw)
+        t += dt_ms * MS
+    return out, t
+
+
+def test_fresh_inputs_lead_to_an_approach_with_obstacles_and_deadline(planner):
+    out, t = run(planner, 1)
+    assert out.decision.action == "wait_home" and out.command.mode == "home"
+    assert out.selection is not None and out.selection.found
+    assert out.status is not None and out.status.state == "wait_home"
+    out, t = run(planner, 12, t0=t)
+    assert out.decision.action == "approach"
+    cmd = out.command
+    assert cmd.mode == "track_pose" and cmd.gripper == "open"
+    assert cmd.deadline_ns == cmd.header.stamp_ns + 200 * MS
+    assert cmd.obstacles is not None and 0 < len(cmd.obstacles) <= 500
+    assert cmd.grasp_id in (0, 1, 2)
+    sel = out.selection
+    np.testing.assert_allclose(cmd.target.position, sel.standoff[:3, 3], atol=1e-9)
+    # the standoff is 10 cm back along the chosen grasp's approach axis
+    np.testing.assert_allclose(sel.standoff[:3, 3], sel.grasp[:3, 3] - 0.1 * sel.grasp[:3, 2], atol=1e-9)
+    assert out.status is None or out.status.state == "approach"
+
+
+def test_stale_and_future_inputs_never_approach(planner):
+    cfg = planner.config
+    kin = planner.kin
+    t = T0
+    for k in range(20):
+        # clouds 0.4 s old: stale
+        out = planner.tick(t, scene.grasp_set(t), scene.clouds(t - 400 * MS), scene.robot_state(t, planner.q_home, kin))
+        assert out.command.mode != "track_pose" and out.decision.action != "approach"
+        t += 66 * MS
+    assert planner.metrics.counters.get("stale_clouds", 0) >= 20
+    for k in range(20):
+        # grasps stamped 50 ms in the future: refused, counted
+        out = planner.tick(t, scene.grasp_set(t + 50 * MS), scene.clouds(t), scene.robot_state(t, planner.q_home, kin))
+        assert out.decision.action != "approach"
+        t += 66 * MS
+    assert planner.metrics.counters.get("future_grasps", 0) >= 20
+    assert planner.metrics.future_stamp_max_ms >= 49
+    # robot state 30 ms old: hold
+    out = planner.tick(t, scene.grasp_set(t), scene.clouds(t), scene.robot_state(t - 30 * MS, planner.q_home, kin))
+    assert out.decision.action == "hold_stale" and out.command.mode == "hold"
+    assert cfg.robot_deadline_s == 0.02
+
+
+def test_stale_inputs_stop_a_running_approach(planner):
+    out, t = run(planner, 14)
+    assert out.decision.action == "approach"
+    out = planner.tick(t, scene.grasp_set(t - 350 * MS), scene.clouds(t - 350 * MS),
+                       scene.robot_state(t, planner.q_home, planner.kin))
+    assert out.decision.action == "pause" and out.command.mode == "hold"
+
+
+def test_grasp_starts_at_the_standoff_and_is_latched(planner):
+    out, t = run(planner, 14)
+    q_s = out.selection.q_standoff
+    out, t = run(planner, 1, t0=t, q=q_s)
+    assert out.decision.action == "grasp"
+    cmd = out.command
+    assert cmd.mode == "grasp_line" and cmd.retreat is not None
+    sel_pushed = planner.latched.pushed
+    np.testing.assert_allclose(cmd.target.position, sel_pushed[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(cmd.retreat.position, planner.latched.standoff[:3, 3], atol=1e-9)
+    assert out.status.attempts == 1
+    # the grasp keeps its target even when new grasps arrive
+    other = scene.grasp_poses().copy()
+    other[:, :3, 3] += [0.0, 0.05, 0.0]
+    out = planner.tick(t, scene.grasp_set(t, poses=other), scene.clouds(t), scene.robot_state(t, q_s, planner.kin))
+    assert out.command.mode == "grasp_line"
+    np.testing.assert_allclose(out.command.target.position, sel_pushed[:3, 3], atol=1e-9)
+
+
+def test_episode_start_resets_the_task(planner):
+    out, t = run(planner, 14)
+    assert out.decision.action == "approach"
+    ev = m.EpisodeEvent(header=m.Header(stamp_ns=t), event="start", scenario="s", object="o")
+    out, t = run(planner, 1, t0=t, episode=[ev])
+    assert out.decision.action == "wait_home" and planner.prev_standoff is not None
+
+
+def test_no_ik_and_blocked_paths_are_skipped(shared_checker):
+    chk = shared_checker
+    kin = chk.kin
+    q_home = np.asarray(kin.limits.q_home, float)
+    hand = scene.hand_points()
+    chk.update(q_home, hand)
+    good = scene.grasp_poses()
+    far = good[0].copy()
+    far[:3, 3] = [1.6, 0.0, 0.4]  # out of reach: no IK
+    poses = np.stack([far, good[0]])
+    home_hand = kin.fk(q_home, "hand")
+    # make the unreachable grasp the cheapest (no home bias, previous choice there), so it is
+    # checked first and must be skipped
+    from services.planner.select import SelectionWeights, translate_z
+
+    w = SelectionWeights(w_home=0.0)
+    prev = translate_z(far, -w.standoff_m)
+    assert select_grasp(poses, [0.9, 0.9], prev, home_hand, w, ids=np.array([7, 8])).grasp_id == 7
+    sel = select_grasp(poses, [0.9, 0.9], prev, home_hand, w, ids=np.array([7, 8]), checker=chk)
+    assert sel.found and sel.grasp_id == 8
+    assert sel.rejected.get("no_ik", 0) >= 1
+    assert sel.path_kind == "straight" and sel.line is not None
+    # standoff inside the hand cloud: rejected for clearance
+    blocked_hand = np.concatenate([hand, (sel.standoff[:3, 3] + np.random.default_rng(0).normal(0, 0.01, (50, 3))).astype(np.float32)])
+    chk.update(q_home, blocked_hand)
+    sel2 = select_grasp(good[:1], [0.9], None, home_hand, ids=np.array([8]), checker=chk)
+    assert not sel2.found or sel2.flipped != sel.flipped
+    assert sum(sel2.rejected.values()) >= 1
+
+
+def test_blocked_straight_line_needs_rrt(shared_checker):
+    chk = shared_checker
+    kin = chk.kin
+    q_home = np.asarray(kin.limits.q_home, float)
+    good = scene.grasp_poses()[0]
+    c = make_candidates(good[None], [0.9], None, PlannerConfig().weights())
+    q_s, ok = chk.ik_batch(c.standoff[:1], [c.key(0)])
+    assert ok[0]
+    # a wall of points across the middle of the straight joint-space line
+    mid = 0.5 * (q_home + q_s[0])
+    Tm = kin.fk(mid, "link7")
+    rng = np.random.default_rng(3)
+    wall = (Tm[:3, 3] + rng.normal(0, 0.02, (200, 3))).astype(np.float32)
+    chk.update(q_home, wall)
+    straight, kind = chk.joint_path(q_s[0], rrt_left=0)
+    assert straight is None and kind == "path_blocked"
+    path, kind = chk.joint_path(q_s[0], rrt_left=1)
+    if path is not None:  # RRT-Connect may or may not get around within its limit
+        assert kind == "rrt"
+        assert np.all(chk.valid(path, chk.p.standoff_clearance_m))
