@@ -4,16 +4,16 @@ The paper approaches a standoff pose reactively, then "initiates an open-loop gr
 moving to the final grasp position and closing the gripper", pushing 5 cm past the predicted
 grasp (the planner already moved `target` forward). Here that is:
 
-1. points every `step_m` on the straight line (position linear, orientation slerped) from the
-   current hand pose to the target, IK'd one after the other (each seeded by the previous one, so
-   the arm stays on one branch and the line stays straight in Cartesian space);
+1. joint points every `step_m` (and at most 0.05 rad of rotation) on the straight line from the
+   current hand pose to the target, from common/robot/paths.py's `cartesian_line` (each point's
+   IK seeded by the previous one, so the arm stays on one branch and the hand on the line);
 2. the same from the target to the retreat pose (the standoff);
-3. both as chained state-to-state ruckig segments (`trajectory.plan_through`), since community
-   ruckig has no intermediate waypoints.
+3. both as chained state-to-state ruckig segments (`trajectory.plan_through`): community ruckig
+   has no intermediate waypoints.
 
-Both lines are planned before the arm moves, so an unreachable line is refused up front. The
-IK is a damped least-squares iteration on common/robot kinematics; every point is checked against
-`max_ik_error_m` and the joint limits.
+Both lines are planned before the arm moves, so an unreachable line is refused up front.
+Between the IK'd points the hand leaves the line by at most a millimetre or so (the segments
+interpolate in joint space over `step_m`); tests/control/test_controller.py measures it.
 """
 
 from __future__ import annotations
@@ -22,82 +22,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.geometry import matrix_to_quat, quat_to_matrix
 from common.robot.kinematics import PandaKinematics
+from common.robot.paths import cartesian_line
 from services.control.config import GraspLineConfig
 from services.control.trajectory import ChainedTrajectory, ScaledLimits, Setpoint, plan_through
 
-__all__ = ["line_poses", "ik_along", "LineIK", "GraspPlan", "plan_grasp_line"]
+__all__ = ["GraspPlan", "line_points", "plan_grasp_line"]
 
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
-    if np.dot(q0, q1) < 0:
-        q1 = -q1
-    d = float(np.clip(np.dot(q0, q1), -1.0, 1.0))
-    if d > 0.9995:
-        out = q0[None] + t[:, None] * (q1 - q0)[None]
-    else:
-        th = np.arccos(d)
-        out = (np.sin((1 - t) * th)[:, None] * q0 + np.sin(t * th)[:, None] * q1) / np.sin(th)
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
-
-
-def line_poses(T0: np.ndarray, T1: np.ndarray, step_m: float, step_rad: float = 0.05) -> np.ndarray:
-    """Poses (K, 4, 4) from T0 (excluded) to T1 (included) on the straight line, <= step_m apart."""
-    dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
-    R = T0[:3, :3].T @ T1[:3, :3]
-    ang = float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
-    k = max(1, int(np.ceil(max(dist / step_m, ang / step_rad))))
-    t = np.arange(1, k + 1) / k
-    quats = _slerp(matrix_to_quat(T0[:3, :3]), matrix_to_quat(T1[:3, :3]), t)
-    out = np.tile(np.eye(4), (k, 1, 1))
-    out[:, :3, :3] = quat_to_matrix(quats)
-    out[:, :3, 3] = T0[:3, 3][None] + t[:, None] * (T1[:3, 3] - T0[:3, 3])[None]
-    return out
-
-
-@dataclass(frozen=True)
-class LineIK:
-    q: np.ndarray  # (K, 7)
-    pos_err: np.ndarray  # (K,) m
-    rot_err: np.ndarray  # (K,) rad
-    ok: bool
-
-
-def _pose_error(T: np.ndarray, T_goal: np.ndarray) -> np.ndarray:
-    dp = T_goal[:3, 3] - T[:3, 3]
-    Re = T_goal[:3, :3] @ T[:3, :3].T
-    # rotation vector of Re (small angles along a dense line; the log map is exact anyway)
-    ang = np.arccos(np.clip((np.trace(Re) - 1) / 2, -1.0, 1.0))
-    w = np.array([Re[2, 1] - Re[1, 2], Re[0, 2] - Re[2, 0], Re[1, 0] - Re[0, 1]])
-    if ang < 1e-9:
-        rv = 0.5 * w
-    else:
-        rv = w * (ang / (2 * np.sin(ang)))
-    return np.concatenate([dp, rv])
-
-
-def ik_along(kin: PandaKinematics, q_seed: np.ndarray, poses: np.ndarray, frame: str = "hand",
-             iters: int = 30, damping: float = 1e-3, tol: float = 1e-5) -> LineIK:
-    """IK of each pose in turn, each seeded by the previous solution (damped least squares)."""
-    lim = kin.limits
-    q = np.array(q_seed, dtype=np.float64)
-    Q = np.empty((len(poses), 7))
-    pe = np.empty(len(poses))
-    re = np.empty(len(poses))
-    for k, T_goal in enumerate(poses):
-        for _ in range(iters):
-            e = _pose_error(kin.fk(q, frame), T_goal)
-            if np.linalg.norm(e[:3]) < tol and np.linalg.norm(e[3:]) < 10 * tol:
-                break
-            J = kin.jacobian(q, frame)
-            dq = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), e)
-            q = lim.clip(q + dq)
-        e = _pose_error(kin.fk(q, frame), T_goal)
-        Q[k] = q
-        pe[k] = float(np.linalg.norm(e[:3]))
-        re[k] = float(np.linalg.norm(e[3:]))
-    return LineIK(Q, pe, re, True)
+MAX_JOINT_STEP = 0.3  # rad between neighbouring points: more is a branch switch or a singularity
 
 
 @dataclass(frozen=True)
@@ -115,6 +47,14 @@ class GraspPlan:
         return not self.error
 
 
+def line_points(T0: np.ndarray, T1: np.ndarray, step_m: float, step_rad: float = 0.05) -> int:
+    """How many poses (ends included) put neighbours <= step_m and <= step_rad apart."""
+    dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+    R = T0[:3, :3].T @ T1[:3, :3]
+    ang = float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+    return max(2, int(np.ceil(max(dist / step_m, ang / step_rad))) + 1)
+
+
 def plan_grasp_line(kin: PandaKinematics, lim: ScaledLimits, start: Setpoint, T_grasp: np.ndarray,
                     T_retreat: np.ndarray, cfg: GraspLineConfig) -> GraspPlan:
     """Approach line from the commanded state to the grasp pose, retreat line to the standoff.
@@ -125,19 +65,18 @@ def plan_grasp_line(kin: PandaKinematics, lim: ScaledLimits, start: Setpoint, T_
     lines = []
     q_seed = start.q
     for name, (A, B) in (("approach", (T_now, T_grasp)), ("retreat", (T_grasp, T_retreat))):
-        poses = line_poses(A, B, cfg.step_m)
-        ik = ik_along(kin, q_seed, poses)
-        worst = float(np.max(ik.pos_err))
-        if worst > cfg.max_ik_error_m or float(np.max(ik.rot_err)) > 0.05:
-            return GraspPlan(None, None, None, None,
-                             f"{name} line unreachable (IK error {worst * 1000:.1f} mm)")
-        if np.max(np.abs(np.diff(np.vstack([q_seed, ik.q]), axis=0))) > 0.3:
-            return GraspPlan(None, None, None, None, f"{name} line passes a singularity or flips the arm")
-        lines.append(ik.q)
-        q_seed = ik.q[-1]
+        path = cartesian_line(kin, q_seed, A, B, n=line_points(A, B, cfg.step_m), frame="hand",
+                              max_joint_step=MAX_JOINT_STEP)
+        if not path.success:
+            return GraspPlan(None, None, None, None, f"{name} line unreachable: {path.reason}")
+        err = float(np.max(np.linalg.norm(kin.fk_batch(path.q, "hand")[:, :3, 3] - path.poses[:, :3, 3], axis=1)))
+        if err > cfg.max_ik_error_m:
+            return GraspPlan(None, None, None, None, f"{name} line unreachable (IK error {err * 1000:.1f} mm)")
+        lines.append(path.q[1:])  # the first point is where the line starts
+        q_seed = path.q[-1]
     try:
         approach = plan_through(lines[0], lim, start=start, speed_scale=cfg.speed_scale)
-        end = Setpoint(lines[0][-1], np.zeros(7), np.zeros(7))
+        end = Setpoint(lines[0][-1].copy(), np.zeros(7), np.zeros(7))
         retreat = plan_through(lines[1], lim, start=end, speed_scale=cfg.speed_scale)
     except ValueError as exc:
         return GraspPlan(None, None, None, None, f"no jerk-limited trajectory along the line: {exc}")

@@ -21,8 +21,9 @@ Approximations (for speed; one tick with 500 obstacle points stays well under a 
   velocity-dependent part they carry is small against the damping terms, and the last stage
   (ruckig) bounds what the resulting acceleration can do anyway;
 - each control sphere sees only its nearest obstacle point (not every point within range);
-- the control spheres are a coarse set (about 20) along the capsules of panda.xml, not the
-  full collision model; obstacle clouds over `max_obstacle_points` are strided down.
+- the control spheres are a coarse subset (about half, 26) of common/robot/collision.py's
+  SphereModel on links 3..7, hand and fingers; obstacle clouds over `max_obstacle_points` are
+  strided down.
 
 Pure numpy over common/robot kinematics (pinocchio placements of the joints and frames); knows
 nothing of the bus. `RmpFlow.evaluate(q, qdot, target, obstacles)` is one tick.
@@ -30,13 +31,12 @@ nothing of the bus. `RmpFlow.evaluate(q, qdot, target, obstacles)` is one tick.
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
-from common.robot.kinematics import PANDA_XML, PandaKinematics
+from common.robot.kinematics import PandaKinematics
 from common.robot.limits import PANDA, JointLimits
 from services.control.config import RmpConfig
 
@@ -55,46 +55,32 @@ class ControlSpheres:
         return len(self.frames)
 
 
-def control_spheres(kind: str = "coarse", mjcf_path=PANDA_XML) -> ControlSpheres:
-    """Spheres along the collision capsules of panda.xml (links 3..7) plus the hand.
+CONTROL_LINKS = ("link3", "link4", "link5", "link6", "link7", "hand", "left_finger", "right_finger")
 
-    coarse: each capsule as spheres spaced about 1.5 radii apart along its axis; full: spaced
-    0.75 radii. link0..link2 are left out: they sit below the shoulder where neither the table
-    nor a person's hand can reach them without reaching the links above first.
+
+def control_spheres(kind: str = "coarse", kin: PandaKinematics | None = None) -> ControlSpheres:
+    """RMPflow's control spheres, taken from common/robot/collision.py's SphereModel.
+
+    Links 3..7, the hand and the fingers (link0..link2 sit below the shoulder, where neither the
+    table nor a person's hand reaches them before reaching the links above). full: every sphere
+    of SphereModel on those links (they enclose panda.xml's collision geometry); coarse: every
+    other sphere of each link plus its last one, about half as many, for speed; the gaps this
+    leaves are far smaller than the collision leaf's reach (`collision_radius`).
     """
-    spacing = {"coarse": 1.5, "full": 0.75}.get(kind)
-    if spacing is None:
+    if kind not in ("coarse", "full"):
         raise ValueError(f"sphere set must be 'coarse' or 'full', not {kind!r}")
-    root = ET.parse(str(mjcf_path)).getroot()
-    frames: list[str] = []
-    centres: list[np.ndarray] = []
-    radii: list[float] = []
-    for body in root.iter("body"):
-        name = body.get("name", "")
-        if name not in ("link3", "link4", "link5", "link6", "link7"):
-            continue
-        for geom in body.findall("geom"):
-            if geom.get("class") != "collision" or geom.get("fromto") is None:
-                continue
-            ft = np.array([float(v) for v in geom.get("fromto").split()])
-            r = float(geom.get("size").split()[0])
-            a, b = ft[:3], ft[3:]
-            n = max(2, int(np.ceil(np.linalg.norm(b - a) / (spacing * r))) + 1)
-            for t in np.linspace(0.0, 1.0, n):
-                frames.append(name)
-                centres.append(a + t * (b - a))
-                radii.append(r)
-    # Hand: the palm box (0.03 x 0.1 x 0.0292 half sizes at z = 0.0292) as three spheres across
-    # its long side, and one sphere per finger at the pads. Frame "hand".
-    for y in (-0.07, 0.0, 0.07):
-        frames.append("hand")
-        centres.append(np.array([0.0, y, 0.03]))
-        radii.append(0.035)
-    for y in (-0.045, 0.045):
-        frames.append("hand")
-        centres.append(np.array([0.0, y, 0.085]))
-        radii.append(0.015)
-    return ControlSpheres(tuple(frames), np.array(centres), np.array(radii))
+    from common.robot.collision import SphereModel
+
+    model = SphereModel(kin)
+    links = np.array(model.sphere_links)
+    keep: list[int] = []
+    for link in CONTROL_LINKS:
+        idx = np.flatnonzero(links == link)
+        if kind == "coarse" and len(idx) > 2:
+            idx = np.unique(np.append(idx[::2], idx[-1]))
+        keep += idx.tolist()
+    keep_a = np.array(keep)
+    return ControlSpheres(tuple(str(v) for v in links[keep_a]), model.local_centers[keep_a].copy(), model.radii[keep_a].copy())
 
 
 @dataclass(frozen=True)
@@ -136,7 +122,7 @@ class RmpFlow:
         self.cfg = cfg or RmpConfig()
         self.limits = limits
         self.kin = kin or PandaKinematics(limits=limits)
-        self.spheres = spheres or control_spheres(self.cfg.spheres)
+        self.spheres = spheres or control_spheres(self.cfg.spheres, self.kin)
         self.posture = np.array(limits.q_home if posture is None else posture, dtype=np.float64)
         # per-joint bound on the resolved acceleration (the caller may lower it to what its
         # interpolator plans with)

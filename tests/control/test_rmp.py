@@ -45,7 +45,7 @@ def _clearance(rmp, Q, points):
 def test_coarse_spheres_cover_the_arm():
     s = control_spheres("coarse")
     assert 15 <= len(s) <= 40
-    assert set(s.frames) >= {"link3", "link4", "link5", "link6", "link7", "hand"}
+    assert set(s.frames) == {"link3", "link4", "link5", "link6", "link7", "hand", "left_finger", "right_finger"}
     assert len(control_spheres("full")) > len(s)
 
 
