@@ -81,3 +81,28 @@ def test_planning_realtime_link_down_for_2s_stops_then_recovers(cluster):
         "lost": max(seqs) + 1 - len(seqs),
         "received": len(got),
     }))
+
+
+def test_recorder_killed_mid_run_leaves_a_readable_file(cluster):
+    """The recorder on the planning machine records the realtime machine's clock, then SIGKILL."""
+    import time
+
+    from common.recording import inspect
+
+    mcap = cluster.workdir / "run.mcap"
+    rec = cluster.python("planning", ["-m", "common.cli", "record", "--zenoh-config",
+                                      str(cluster.config("planning", "recorder")), "--cell", "cellx",
+                                      "-o", str(mcap)], "recorder")
+    assert rec.wait_log("recording"), rec.log()
+    pub = cluster.python("realtime", ["-m", "tests.distributed.clockpub", "--zenoh-config",
+                                      str(cluster.config("realtime", "sim")), "--cell", "cellx",
+                                      "--rate", "200", "--seconds", "8"], "clockpub")
+    assert pub.wait_log("clockpub: ready"), pub.log()
+    time.sleep(3.0)
+    rec.proc.kill()
+    rec.proc.wait()
+    ins = inspect(mcap)
+    clock = ins.channels.get("handover/cellx/clock")
+    print(json.dumps({"figure": "recorder SIGKILL mid-run", "clock_messages_readable": clock.count if clock else 0,
+                      "truncated": ins.truncated}))
+    assert clock is not None and clock.count > 100, (ins, rec.log())
