@@ -181,15 +181,37 @@ class SphereModel:
         self.local_centers = np.concatenate(centers)  # (S, 3) in the sphere's link frame
         self.radii = np.concatenate(radii) + float(padding)  # (S,)
         self.frame_of_sphere = np.array([self.frames.index(l) for l in links])
-        # Spheres grouped by frame, for the batched transform.
-        self._groups = [(self.frames.index(f), np.flatnonzero(self.frame_of_sphere == self.frames.index(f)))
-                        for f in self.frames]
+        s_count, f_count = len(self.radii), len(self.frames)
+        # One bounding sphere per link (centre in the link frame, radius enclosing its spheres):
+        # the coarse level that lets batched queries skip links far from everything.
+        self._link_center_local = np.empty((f_count, 3))
+        self.link_radii = np.empty(f_count)
+        for f in range(f_count):
+            members = self.frame_of_sphere == f
+            lo = (self.local_centers[members] - self.radii[members, None]).min(axis=0)
+            hi = (self.local_centers[members] + self.radii[members, None]).max(axis=0)
+            self._link_center_local[f] = (lo + hi) / 2
+            self.link_radii[f] = np.max(np.linalg.norm(self.local_centers[members] - (lo + hi) / 2, axis=1)
+                                        + self.radii[members])
+        # Spheres and link centres grouped by frame, for the batched transform.
+        local = np.concatenate([self.local_centers, self._link_center_local])
+        frame_of_point = np.concatenate([self.frame_of_sphere, np.arange(f_count)])
+        self._groups = [(f, np.flatnonzero(frame_of_point == f), local[frame_of_point == f])
+                        for f in range(f_count)]
+        self._num_points = s_count + f_count
         excluded = _excluded_pairs(path)
-        i, j = np.triu_indices(len(self.radii), k=1)
+        i, j = np.triu_indices(s_count, k=1)
         keep = [frozenset((links[a], links[b])) not in excluded and links[a] != links[b]
                 for a, b in zip(i, j)]
         self.self_pairs = np.stack([i[keep], j[keep]], axis=1)  # (K, 2) sphere index pairs
         self._pair_radius = self.radii[self.self_pairs[:, 0]] + self.radii[self.self_pairs[:, 1]]
+        # The same pairs grouped by link pair, for the link-level prefilter.
+        pair_links = np.stack([self.frame_of_sphere[self.self_pairs[:, 0]],
+                               self.frame_of_sphere[self.self_pairs[:, 1]]], axis=1)
+        link_pairs = np.unique(np.sort(pair_links, axis=1), axis=0)
+        self._link_pairs = link_pairs
+        self._link_pair_members = [np.flatnonzero(np.all(np.sort(pair_links, axis=1) == lp, axis=1))
+                                   for lp in link_pairs]
 
     @property
     def num_spheres(self) -> int:
@@ -204,22 +226,27 @@ class SphereModel:
         p = np.array([poses[f][:3, 3] for f in self.frames])[self.frame_of_sphere]
         return np.einsum("sij,sj->si", R, self.local_centers) + p, self.radii
 
-    def spheres_batch(self, Q: np.ndarray) -> np.ndarray:
-        """Sphere centres (N, S, 3) in base for configurations Q (N, 7)."""
+    def _points_batch(self, Q: np.ndarray) -> np.ndarray:
+        """Sphere centres then link-sphere centres, (N, S + F, 3), in base."""
         kin = self.kin
         chain = kin.chain_soa(Q, max(kin.frame_joint(f) for f in self.frames))
-        out = np.empty((3, self.num_spheres, chain.P.shape[-1]))
-        for frame_index, members in self._groups:
+        out = np.empty((3, self._num_points, chain.P.shape[-1]))
+        for frame_index, members, local in self._groups:
             R, p = kin.frame_soa(chain, self.frames[frame_index])  # R[column, component, n]
-            out[:, members] = np.einsum("kcn,sk->csn", R, self.local_centers[members]) + p[:, None, :]
+            out[:, members] = np.einsum("kcn,sk->csn", R, local) + p[:, None, :]
         return out.transpose(2, 1, 0)
+
+    def spheres_batch(self, Q: np.ndarray) -> np.ndarray:
+        """Sphere centres (N, S, 3) in base for configurations Q (N, 7)."""
+        return self._points_batch(Q)[:, : self.num_spheres]
 
     def sphere_jacobians(self, q: np.ndarray) -> np.ndarray:
         """Linear Jacobians (S, 3, 7) of the sphere centres at q (7,), in base axes."""
         centers, _ = self.spheres(q)
         out = np.empty((self.num_spheres, 3, 7))
-        for frame_index, members in self._groups:
+        for frame_index in range(len(self.frames)):
             frame = self.frames[frame_index]
+            members = np.flatnonzero(self.frame_of_sphere == frame_index)
             J = self.kin.jacobian(q, frame)  # LOCAL_WORLD_ALIGNED at the frame origin
             r = centers[members] - self.kin.fk(q, frame)[:3, 3]
             # v_point = v_origin + w x r = Jv qd - r x (Jw qd)
@@ -239,11 +266,29 @@ class SphereModel:
 
     def signed_distance_batch(self, Q: np.ndarray, points: np.ndarray | PointIndex,
                               workers: int = 1) -> np.ndarray:
-        """Clearance (N,) for each configuration of Q (N, 7); see signed_distance."""
-        centers = self.spheres_batch(Q)
-        n, s, _ = centers.shape
-        d, _ = _as_index(points).nearest(centers.reshape(-1, 3), workers=workers)
-        return (d.reshape(n, s) - self.radii).min(axis=1)
+        """Clearance (N,) for each configuration of Q (N, 7); see signed_distance.
+
+        Exact, but computed coarse to fine: one nearest-point query per link bounding sphere
+        gives every sphere an upper bound (its distance to that point) and every link a lower
+        bound; only the spheres of links whose lower bound beats the best upper bound of their
+        configuration get a query of their own (typically a third of them).
+        """
+        index = _as_index(points)
+        both = self._points_batch(Q)
+        n, s = both.shape[0], self.num_spheres
+        if len(index) == 0:
+            return np.full(n, np.inf)
+        centers, link_centers = both[:, :s], both[:, s:]
+        d_link, i_link = index.nearest(link_centers.reshape(-1, 3), workers=workers)
+        d_link = d_link.reshape(n, -1)
+        near = index.points[i_link.reshape(n, -1)][:, self.frame_of_sphere]  # (N, S, 3)
+        upper = np.sqrt(((centers - near) ** 2).sum(axis=2)) - self.radii  # (N, S)
+        best = upper.min(axis=1)
+        refine = (d_link - self.link_radii < best[:, None])[:, self.frame_of_sphere]  # (N, S)
+        if refine.any():
+            d, _ = index.nearest(centers[refine], workers=workers)
+            upper[refine] = np.minimum(upper[refine], d - np.broadcast_to(self.radii, (n, s))[refine])
+        return upper.min(axis=1)
 
     def per_sphere_distance(self, q: np.ndarray, points: np.ndarray | PointIndex) -> SphereDistances:
         """For each sphere at q: signed distance, nearest point and push-away direction."""
@@ -271,10 +316,21 @@ class SphereModel:
 
     def self_collision_batch(self, Q: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """(N,) self_collision for each configuration of Q (N, 7)."""
-        centers = self.spheres_batch(Q)
-        diff = centers[:, self.self_pairs[:, 0]] - centers[:, self.self_pairs[:, 1]]
-        gap = np.sqrt(np.einsum("nkc,nkc->nk", diff, diff)) - self._pair_radius
-        return np.any(gap < margin, axis=1)
+        both = self._points_batch(Q)
+        centers, links = both[:, : self.num_spheres], both[:, self.num_spheres:]
+        a, b = self._link_pairs[:, 0], self._link_pairs[:, 1]
+        # Link bounding spheres first: only overlapping link pairs get their sphere pairs checked.
+        link_gap = np.linalg.norm(links[:, a] - links[:, b], axis=2) - self.link_radii[a] - self.link_radii[b]
+        hit = np.zeros(len(centers), dtype=bool)
+        for k in np.flatnonzero((link_gap < margin).any(axis=0)):
+            rows = np.flatnonzero((link_gap[:, k] < margin) & ~hit)
+            if rows.size == 0:
+                continue
+            pairs = self.self_pairs[self._link_pair_members[k]]
+            diff = centers[rows[:, None], pairs[:, 0]] - centers[rows[:, None], pairs[:, 1]]
+            gap = np.sqrt(np.einsum("nkc,nkc->nk", diff, diff)) - self._pair_radius[self._link_pair_members[k]]
+            hit[rows[np.any(gap < margin, axis=1)]] = True
+        return hit
 
     def _moving(self, skip_links: tuple[str, ...]) -> np.ndarray:
         return np.array([link not in skip_links for link in self.sphere_links])
