@@ -36,7 +36,7 @@ from services.perception.config import DEFAULT_MODEL, CropConfig  # noqa: E402
 from services.perception.pipeline import Extractor  # noqa: E402
 from services.perception.segment import DepthSegmenter, NetSegmenter  # noqa: E402
 
-HAND, OBJECT = 1, 2
+HAND, OBJECT, ROBOT = 1, 2, 3
 
 
 def synthetic_frames(width: int, height: int, n: int, seed: int):
@@ -45,19 +45,21 @@ def synthetic_frames(width: int, height: int, n: int, seed: int):
     for k in range(n):
         scene = syn.random_hand_scene(rng, with_object=True)
         frame, body, lab = syn.frame_messages(scene, width, height, stamp_ns=(k + 1) * 10**8)
-        out.append((codec.encode(frame), body, lab))
+        out.append((codec.encode(frame), body, lab, None))
     return out
 
 
-def recording_frames(path: Path, limit: int):
-    from services.perception.labels import paired_frames, read_recording
+def recording_frames(path: Path, limit: int, every: int = 1):
+    """(encoded rgbd, body, truth labels, robot q or None) of a recording with sim/truth."""
+    from services.perception.labels import paired_frames, read_recording, read_robot_states
 
+    states = read_robot_states(path)
     bodies, stream = read_recording(path)
     out = []
-    for frame, body, truth in paired_frames(stream, bodies):
-        if truth is None:
+    for k, (frame, body, truth) in enumerate(paired_frames(stream, bodies)):
+        if truth is None or k % every:
             continue
-        out.append((codec.encode(frame), body, truth))
+        out.append((codec.encode(frame), body, truth, states.q_at(frame.header.stamp_ns)))
         if len(out) >= limit:
             break
     return out
@@ -66,9 +68,12 @@ def recording_frames(path: Path, limit: int):
 def quality(ex: Extractor, frames) -> dict:
     tp = fp = fn = 0
     hand_total = hand_as_obj = obj_total = obj_kept = 0
-    for data, body, truth in frames:
+    reasons: dict[str, int] = {}
+    robot_total = robot_kept = 0
+    for data, body, truth, q in frames:
         frame = codec.decode(data, m.RgbdFrame)
-        res = ex.process(frame, body)
+        res = ex.process(frame, body, q)
+        reasons[res.reason or "published"] = reasons.get(res.reason or "published", 0) + 1
         if res.pixels is None:
             continue
         rows, cols = res.roi.to_image(res.pixels).T
@@ -81,10 +86,14 @@ def quality(ex: Extractor, frames) -> dict:
         hand_as_obj += int((~pred_hand & res.kept & (t == HAND)).sum())
         obj_total += int((t == OBJECT).sum())
         obj_kept += int((~pred_hand & res.kept & (t == OBJECT)).sum())
+        robot_total += int((t == ROBOT).sum())
+        robot_kept += int((~pred_hand & res.kept & (t == ROBOT)).sum())
     return {
         "hand_iou": tp / max(tp + fp + fn, 1),
         "hand_as_object": hand_as_obj / max(hand_total, 1),
         "object_kept": obj_kept / max(obj_total, 1),
+        "robot_as_object": robot_kept / max(robot_total, 1) if robot_total else None,
+        "frames": reasons,
     }
 
 
@@ -92,10 +101,10 @@ def speed(ex: Extractor, frames, repeats: int) -> dict:
     """Decode -> process -> build and encode the clouds message, per frame."""
     times = []
     for r in range(repeats):
-        for data, body, _ in frames:
+        for data, body, _, q in frames:
             t0 = time.perf_counter()
             frame = codec.decode(data, m.RgbdFrame)
-            res = ex.process(frame, body)
+            res = ex.process(frame, body, q)
             if res.reason is None:
                 codec.encode(m.HandObjectClouds(
                     header=m.Header(stamp_ns=frame.header.stamp_ns, source_stamp_ns=frame.header.stamp_ns),
@@ -111,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--light", type=Path, default=DEFAULT_MODEL, help="light checkpoint")
     ap.add_argument("--resnet50", type=Path, default=DEFAULT_MODEL.with_name("hand_resnet50.pt"))
     ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--every", type=int, default=1, help="use every N-th frame of the recording")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (the service's net.threads)")
     ap.add_argument("--skip-resnet50", action="store_true")
@@ -122,14 +132,21 @@ def main(argv: list[str] | None = None) -> int:
     from services.perception.net import HandSegNet, save_checkpoint
 
     if args.recording:
-        qual_frames = recording_frames(args.recording, args.frames)
+        qual_frames = recording_frames(args.recording, args.frames, args.every)
         source = f"recording {args.recording}"
     else:
         qual_frames = synthetic_frames(640, 360, args.frames, seed=100)
         source = "synthetic ray-cast frames (services/perception/synthetic.py); no sim episodes"
     speed_frames = {"360p": synthetic_frames(640, 360, 4, seed=200) if args.recording is None else qual_frames[:8],
+                    # 720p from the synthetic renderer in both cases (a 720p sim recording can be passed as --recording)
                     "720p": synthetic_frames(1280, 720, 4, seed=300)}
     crop = CropConfig()
+    robot_distance = None
+    if any(f[3] is not None for f in qual_frames):
+        from common.robot.collision import SphereModel
+        from services.perception.pipeline import sphere_robot_distance
+
+        robot_distance = sphere_robot_distance(SphereModel().spheres)
     tmp = Path(tempfile.mkdtemp(prefix="bench_perception_"))
     segmenters = {"depth_fallback": (DepthSegmenter(), True)}
     for arch, path in (("light", args.light), ("fpn_resnet50", args.resnet50)):
@@ -142,9 +159,10 @@ def main(argv: list[str] | None = None) -> int:
         segmenters[arch] = (NetSegmenter(path, "cpu", threads=args.threads), trained)
     out: dict = {"source": source, "threads": args.threads, "cpu_count": os.cpu_count(), "segmenters": {}}
     for name, (seg, trained) in segmenters.items():
-        ex = Extractor(seg, crop)
+        ex = Extractor(seg, crop, robot_distance=robot_distance)
         row: dict = {"trained": trained}
         q = quality(ex, qual_frames) if trained else {"hand_iou": None, "hand_as_object": None, "object_kept": None}
+        row["frames_used"] = len(qual_frames)
         row.update(q)
         for res_name, frames in speed_frames.items():
             sp = speed(ex, frames, args.repeats)
@@ -155,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
             ckpt = args.light if name == "light" else args.resnet50
             if not Path(ckpt).is_file():
                 ckpt = tmp / f"{name}_random.pt"
-            exc = Extractor(NetSegmenter(ckpt, "cuda"), crop)
+            exc = Extractor(NetSegmenter(ckpt, "cuda"), crop, robot_distance=robot_distance)
             row["fps_720p_cuda"] = speed(exc, speed_frames["720p"], args.repeats)["fps"]
         out["segmenters"][name] = row
     default = "light" if segmenters.get("light", (None, False))[1] else "depth_fallback"

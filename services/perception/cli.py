@@ -6,8 +6,9 @@
     handover calibrate RECORDING.mcap -o camera_pose.json    camera pose in base (ChArUco on the gripper)
 
 A recording is an MCAP file of the bus (``handover record``) with camera/rgbd and camera/body,
-e.g. of the sim's bare_hand scenario; with sim/truth in it (the sim run with --truth), `label`
-also stores the ground-truth masks and prints how well the label-free masks match them.
+e.g. of the sim's bare_hand scenario; with robot/state in it, the robot's own points near the
+palm are kept out of the masks; with sim/truth in it (the sim run with --truth), `label` also
+stores the ground-truth masks and prints how well the label-free masks match them.
 """
 
 from __future__ import annotations
@@ -24,12 +25,22 @@ from common.errors import HandoverError
 def _label(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from services.perception.labels import LabelConfig, label_frame, mask_iou, paired_frames, read_recording, truth_sample, write_dataset
+    from services.perception.labels import (
+        LabelConfig, label_frame, mask_iou, paired_frames, read_recording, read_robot_states, truth_sample, write_dataset,
+    )
 
-    cfg = LabelConfig(radius_m=args.radius, close_px=args.close, size=args.size, min_points=args.min_points)
+    cfg = LabelConfig(radius_m=args.radius, close_px=args.close, size=args.size, min_points=args.min_points,
+                      min_palm_coverage=args.min_palm_coverage)
     samples, ious = [], []
     n_frames = 0
+    robot_distance = None
     for rec in args.recordings:
+        states = read_robot_states(rec)
+        if len(states) and robot_distance is None:
+            from common.robot.collision import SphereModel
+            from services.perception.pipeline import sphere_robot_distance
+
+            robot_distance = sphere_robot_distance(SphereModel().spheres)
         bodies, stream = read_recording(rec)
         for k, (frame, body, truth) in enumerate(paired_frames(stream, bodies)):
             n_frames += 1
@@ -40,7 +51,7 @@ def _label(args: argparse.Namespace) -> int:
                     continue
                 s = truth_sample(frame, body, truth, cfg)
             else:
-                s = label_frame(frame, body, cfg, truth)
+                s = label_frame(frame, body, cfg, truth, states.q_at(frame.header.stamp_ns), robot_distance)
             if s is None:
                 continue
             samples.append(s)
@@ -153,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--size", type=int, default=160, help="network input side, px (default 160)")
     lp.add_argument("--min-points", type=int, default=200, help="skip frames with fewer cropped points")
     lp.add_argument("--every", type=int, default=1, help="use every N-th paired frame")
+    lp.add_argument("--min-palm-coverage", type=float, default=0.5,
+                    help="skip frames where less of the palm has depth (dark skin, gloves: the mask would miss the hand)")
     lp.add_argument("--max-frames", type=int, default=0, help="stop after this many samples (0 = all)")
     lp.add_argument("--from-truth", action="store_true",
                     help="masks from the sim's ground truth instead (evaluation sets with objects; not for training claims)")

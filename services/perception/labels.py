@@ -44,6 +44,13 @@ class LabelConfig:
     flying_rel: float = 0.02
     max_roi_side: int = 400
     palm_min_confidence: float = 0.3
+    # Quality gate: share of pixels within this radius of the palm that have a depth reading.
+    # A hand the camera cannot measure (dark skin or glove: the paper's first failure case)
+    # would give a mask with the hand missing, teaching the network that such a hand is
+    # background; those frames are skipped instead.
+    palm_disc_m: float = 0.03
+    min_palm_coverage: float = 0.5
+    robot_margin_m: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -63,9 +70,31 @@ def resize_mask(mask: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(mask.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST)
 
 
+def palm_coverage(depth_mm: np.ndarray, cam: CameraModel, palm: np.ndarray, radius_m: float) -> float:
+    """Share of the pixels within ``radius_m`` of the palm (its projected disc) with a depth reading."""
+    u = cam.fx * palm[0] / palm[2] + cam.cx
+    v = cam.fy * palm[1] / palm[2] + cam.cy
+    r = max(1.0, cam.fx * radius_m / palm[2])
+    x0, x1 = int(max(0, u - r)), int(min(cam.width, u + r + 1))
+    y0, y1 = int(max(0, v - r)), int(min(cam.height, v + r + 1))
+    if x1 <= x0 or y1 <= y0:
+        return 0.0
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    disc = (xx - u) ** 2 + (yy - v) ** 2 <= r * r
+    if not disc.any():
+        return 0.0
+    return float((depth_mm[y0:y1, x0:x1][disc] > 0).mean())
+
+
 def label_frame(frame: m.RgbdFrame, body: m.BodyFrame, cfg: LabelConfig = LabelConfig(),
-                truth: np.ndarray | None = None) -> Sample | None:
-    """One bare-hand frame -> a training sample, or None (bad frame, no palm, too few points)."""
+                truth: np.ndarray | None = None, robot_q: np.ndarray | None = None,
+                robot_distance=None) -> Sample | None:
+    """One bare-hand frame -> a training sample, or None (bad frame, no palm, too few points,
+    or a palm the depth camera does not see).
+
+    With the robot state and a robot distance model (`pipeline.sphere_robot_distance`), the
+    robot's own points in the crop (the arm waits near the handover zone) are left out of the mask.
+    """
     if check_frame(frame) is not None:
         return None
     kp = body_keypoints(body, cfg.palm_min_confidence)
@@ -76,11 +105,22 @@ def label_frame(frame: m.RgbdFrame, body: m.BodyFrame, cfg: LabelConfig = LabelC
                        flying_jump_m=cfg.flying_jump_m, flying_rel=cfg.flying_rel, max_side=cfg.max_roi_side)
     if crop is None or len(crop.points) < cfg.min_points:
         return None
+    if palm_coverage(frame.depth, cam, kp["palm"], cfg.palm_disc_m) < cfg.min_palm_coverage:
+        return None
     color = decode_color(frame.color)
     if color is None:
         return None
     roi = crop.roi
-    raw = points_to_mask(crop.pixels, (roi.height, roi.width))
+    pixels = crop.pixels
+    if robot_q is not None and robot_distance is not None:
+        from common.geometry import pose_to_matrix
+        from services.perception.cloud import transform_points
+
+        pts = transform_points(pose_to_matrix(frame.camera_pose), crop.points)
+        pixels = pixels[robot_distance(np.asarray(robot_q, float), pts) > cfg.robot_margin_m]
+        if len(pixels) < cfg.min_points:
+            return None
+    raw = points_to_mask(pixels, (roi.height, roi.width))
     mask = resize_mask(raw, cfg.size)
     if cfg.close_px > 1:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.close_px, cfg.close_px))
@@ -143,6 +183,39 @@ def paired_frames(messages: Iterable[tuple[str, m.Message]], bodies: list[m.Body
             yield from emit(stamp, frame, None)
     for stamp, frame in frames.items():
         yield from emit(stamp, frame, truths.get(stamp))
+
+
+class RobotStates:
+    """robot/state of a recording, looked up by stamp (nearest within ``max_dt_ns``)."""
+
+    def __init__(self, states: list[m.RobotState], max_dt_ns: int = 50_000_000) -> None:
+        states = sorted(states, key=lambda s: s.header.stamp_ns)
+        self.stamps = np.array([s.header.stamp_ns for s in states], dtype=np.int64)
+        self.q = np.array([s.q for s in states]) if states else np.zeros((0, 7))
+        self.max_dt_ns = max_dt_ns
+
+    def __len__(self) -> int:
+        return len(self.stamps)
+
+    def q_at(self, stamp_ns: int) -> np.ndarray | None:
+        if not len(self.stamps):
+            return None
+        i = int(np.searchsorted(self.stamps, stamp_ns))
+        cand = [j for j in (i - 1, i) if 0 <= j < len(self.stamps)]
+        j = min(cand, key=lambda j: abs(int(self.stamps[j]) - stamp_ns))
+        return self.q[j] if abs(int(self.stamps[j]) - stamp_ns) <= self.max_dt_ns else None
+
+
+def read_robot_states(path: Path) -> RobotStates:
+    from common.recording import read_messages
+
+    out = []
+    for r in read_messages(Path(path), keys=["robot/state"]):
+        try:
+            out.append(r.decode())
+        except HandoverError:
+            continue
+    return RobotStates(out)
 
 
 def read_recording(path: Path) -> tuple[list[m.BodyFrame], Iterator[tuple[str, m.Message]]]:
