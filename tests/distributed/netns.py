@@ -18,6 +18,7 @@ does. Everything is torn down on exit: processes first, then namespaces and thei
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -50,6 +51,20 @@ def _ip(*args: str) -> None:
         raise RuntimeError(f"ip {' '.join(args)}: {r.stderr.strip()}")
 
 
+def remove_stale() -> list[str]:
+    """Delete namespaces (and hosts files) left by an earlier test run that was killed outright."""
+    r = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True)
+    removed = []
+    for line in r.stdout.splitlines():
+        name = line.split()[0] if line.split() else ""
+        match = re.fullmatch(r"hv(\d+)(ca|pl|re)", name)
+        if match and not Path(f"/proc/{match.group(1)}").exists():
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+            shutil.rmtree(Path("/etc/netns") / name, ignore_errors=True)
+            removed.append(name)
+    return removed
+
+
 class Cluster:
     """The three machines. Use as a context manager; `start_routers()` brings the bus up."""
 
@@ -79,6 +94,7 @@ class Cluster:
         self.down()
 
     def up(self) -> None:
+        remove_stale()
         for m, ns in self.ns.items():
             _ip("netns", "add", ns)
             self._made.append(ns)

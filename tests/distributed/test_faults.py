@@ -21,7 +21,14 @@ import pytest
 from common.keys import TOPICS
 from tests.distributed.pipeline import SERVICES, Pipeline, wait
 
-pytestmark = [pytest.mark.netns, pytest.mark.slow]
+pytestmark = [
+    pytest.mark.netns,
+    pytest.mark.slow,
+    # Each test is one whole simulated episode across three namespaces (minutes on a small CPU):
+    # opt-in, so the default test run stays within its budget.
+    pytest.mark.skipif(os.environ.get("HANDOVER_NETNS_FAULTS") != "1",
+                       reason="pipeline fault tests across namespaces are opt-in: set HANDOVER_NETNS_FAULTS=1"),
+]
 
 SCENARIO = "systematic_banana_flat"
 TIMEOUT_S = float(os.environ.get("HANDOVER_NETNS_TIMEOUT", "600"))
