@@ -589,7 +589,7 @@ _LIST = [
           "box bottle, cylinder cap", shiny=True, grips=("side", "pinch_top", "palm_up"),
           grasp=_g((0.006, 0, 0.05), MINUS_X, Y)),
     _spec("small_pillow", "household_b", 0.25, (0.47, 0.25, 0.10), (0.75, 0.6, 0.8, 1),
-          "3 boxes on soft hinges, compliant contact", deformable=True, grips=("end", "palm_up"),
+          "3 boxes on soft hinges, compliant contact", deformable=True, grips=("pinch_top", "palm_up"),
           grasp=_g((0.22, 0, 0.04), MINUS_X, Z)),
     _spec("t_shirt", "household_b", 0.16, (0.56, 0.36, 0.008), (0.85, 0.2, 0.2, 1),
           "4 torso panels + sleeve flap on soft hinges", deformable=True, grips=("end", "pinch_top"),
