@@ -98,12 +98,12 @@ def settle(collectors, expected_each: int, timeout: float = 8.0) -> None:
 
 def test_client_without_certificate_cannot_connect(deployment):
     for machine in deployment["site"].ports:
-        with pytest.raises(zenoh.ZError):
+        open_client(deployment, machine, "planner").close()  # the router is there for a certificate
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
             # trusts the CA (so it could verify the router) but presents no certificate
             open_client(deployment, machine, "planner", timeout_ms=500,
-                        **{"transport/link/tls": {"root_ca_certificate": str(deployment["certs"] / "ca.pem"),
-                                                  "enable_mtls": True}})
-    with pytest.raises(zenoh.ZError):  # plain TCP to the TLS port
+                        **{"transport/link/tls": {"root_ca_certificate": str(deployment["certs"] / "ca.pem")}})
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):  # plain TCP to the TLS port
         open_client(deployment, "realtime", "planner", timeout_ms=500,
                     **{"connect/endpoints": [f"tcp/127.0.0.1:{deployment['site'].ports['realtime']}"],
                        "transport/link/protocols": ["tcp"]})
@@ -113,7 +113,7 @@ def test_certificate_from_another_ca_cannot_connect(deployment, tmp_path):
     rogue = make_certs(tmp_path / "rogue")  # same common names, another CA
     # the rogue trusts the real CA, so only the router's check of its certificate stops it
     (rogue / "ca.pem").write_bytes((deployment["certs"] / "ca.pem").read_bytes())
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
         open_client(deployment, "realtime", "planner", certs=rogue, timeout_ms=500)
 
 
