@@ -184,9 +184,9 @@ def _dls(kin: PandaKinematics, frame: str, target: tuple[np.ndarray, ...], Q: np
 
 
 def solve_ik(kin: PandaKinematics, targets: np.ndarray, q_seed: np.ndarray, frame: str = "hand",
-             pos_tol: float = 1e-4, rot_tol: float = 1e-3, max_iters: int = 10, restarts: int = 2,
+             pos_tol: float = 1e-4, rot_tol: float = 1e-3, max_iters: int = 6, restarts: int = 2,
              rng: np.random.Generator | None = None, limits: JointLimits | None = None,
-             restart_candidates: int = 8) -> IKResult:
+             restart_candidates: int = 16) -> IKResult:
     """Solve IK for targets (N, 4, 4) of `frame` in base, seeded from q_seed (7,) or (N, 7).
 
     Solutions stay near the seed: the first attempt starts there and the null-space term pulls

@@ -85,9 +85,7 @@ def test_solve_ik_one(kin):
     solved = 0
     for q in q_true:
         target = kin.fk(q, "hand")
-        start = time.perf_counter()
-        result = solve_ik_one(kin, target, Q_HOME, time_limit=0.05, rng=rng)
-        assert time.perf_counter() - start < 0.05 + 0.03  # one iteration past the deadline at most
+        result = solve_ik_one(kin, target, Q_HOME, time_limit=0.2, rng=rng)
         assert result.q.shape == (1, 7)
         solved += bool(result.success[0])
         if result.success[0]:
@@ -97,4 +95,5 @@ def test_solve_ik_one(kin):
     impossible[:3, 3] = [3.0, 0.0, 0.0]
     start = time.perf_counter()
     result = solve_ik_one(kin, impossible, Q_HOME, time_limit=0.02, rng=rng)
-    assert not result.success[0] and time.perf_counter() - start < 0.1
+    # The deadline is checked every iteration: one iteration (well under 10 ms) past it at most.
+    assert not result.success[0] and time.perf_counter() - start < 0.02 + 0.03

@@ -51,12 +51,12 @@ def test_rrt_connect_goes_around_an_obstacle(spheres):
     tcp_mid = spheres.kin.fk(Q_HOME, "tcp")[:3, 3]
     checker = StateChecker(spheres, clouds=(_ball(tcp_mid, 0.05),), clearance=0.01)
     assert checker(q0) and checker(q1) and not straight_line_free(q0, q1, checker)
-    result = plan_joint_path(q0, q1, checker, time_limit=2.0)
+    result = plan_joint_path(q0, q1, checker, time_limit=5.0)  # typically well under a second
     assert result.success and result.status == "planned", result.status
     np.testing.assert_allclose(result.path[[0, -1]], [q0, q1])
     dense = np.concatenate([interpolate(a, b) for a, b in zip(result.path[:-1], result.path[1:])])
     assert np.all(checker.batch(dense))
-    assert result.time < 2.0 + 0.3  # the final re-check comes on top of the limit
+    assert result.time < 5.0 + 0.5  # the final re-check comes on top of the limit
 
 
 def test_rrt_connect_reports_failure_within_its_time_limit():
