@@ -11,7 +11,8 @@ Prints one JSON object:
 - jitter_p99_ms: absolute error of the period of a 250 Hz loop that does a full sim-mode control
   tick (update with RMPflow and 500 points, one ruckig step) and sleeps to an absolute deadline
   (target <= 1.0 ms); the period of the loop in handover-control with the sim is set by the
-  sim's states, so this is the part control itself adds;
+  sim's states, so this is the part control itself adds; jitter_idle_loop_p99_ms is the same
+  loop doing nothing, i.e. what the shared machine's scheduler alone adds;
 - stop_time_s: from the last MotionCommand to standstill of the commanded arm when the commands
   stop while the arm approaches at full speed (tcp speed in approach_speed_mps), the 200 ms
   watchdog included; brake_time_s is the ruckig brake alone.
@@ -115,6 +116,19 @@ def bench_rt(n: int) -> tuple[float, float]:
     return float(np.percentile(ts, 50)), float(np.percentile(ts, 99)), float(np.percentile(cpu, 99))
 
 
+def bench_idle_jitter(seconds: float) -> float:
+    """The same 250 Hz absolute-deadline loop doing nothing: what the OS alone adds here."""
+    starts = []
+    t_next = time.perf_counter()
+    for _ in range(int(seconds / DT)):
+        starts.append(time.perf_counter())
+        t_next += DT
+        left = t_next - time.perf_counter()
+        if left > 0:
+            time.sleep(left)
+    return float(np.percentile(np.abs(np.diff(starts) - DT) * 1e3, 99))
+
+
 def bench_jitter(seconds: float) -> tuple[float, float]:
     c = Controller(allow_resync=False)
     rng = np.random.default_rng(1)
@@ -207,6 +221,7 @@ def main(argv=None) -> int:
         "rt_tick_cpu_p99_ms": round(rt_cpu99, 4),
         "jitter_p99_ms": round(j99, 3),
         "jitter_p50_ms": round(j50, 3),
+        "jitter_idle_loop_p99_ms": round(bench_idle_jitter(args.jitter_s), 3),
         **bench_stop(),
         "obstacle_points": 500,
         "cpu": "shared 2-core development machine",

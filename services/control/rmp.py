@@ -142,6 +142,8 @@ class RmpFlow:
         if tcp.parentJoint != 7:
             raise ValueError("the tcp frame must hang on joint7")
         self._tcp_local = tcp.placement.homogeneous.copy()
+        self._up = np.tile([0.0, 0.0, 1.0], (len(self.spheres), 1))
+        self._obs_key: tuple | None = None
         T_hand = self.kin.fk(limits.q_home, "hand")
         T_tcp = self.kin.fk(limits.q_home, "tcp")
         self.hand_to_tcp = np.linalg.inv(T_hand) @ T_tcp
@@ -205,35 +207,33 @@ class RmpFlow:
         pos_err = 0.0
         rot_err = 0.0
         if target is not None:
+            # Position attractor and the two axis attractors as one 9-row task with a diagonal
+            # metric: one pullback instead of three.
             J_tcp = self._cross(Z, p_tcp[None, :] - O).T  # (3, 7): column j is z_j x (p - o_j)
-            # --- position attractor
             d = np.asarray(target.position, dtype=np.float64) - p_tcp
             dist = float(np.linalg.norm(d))
             pos_err = dist
-            xd = J_tcp @ qd
-            a = cfg.target_gain * d / (dist + cfg.target_softness) - cfg.target_damping * xd
-            w = cfg.target_metric_far + cfg.target_metric_near * np.exp(-dist * dist / (2 * cfg.target_metric_radius ** 2))
-            M += w * (J_tcp.T @ J_tcp)
-            f += w * (J_tcp.T @ a)
-            # --- orientation: attractors on the z and y axes of the tcp
+            w_pos = cfg.target_metric_far + cfg.target_metric_near * np.exp(-dist * dist / (2 * cfg.target_metric_radius ** 2))
+            rows, acc, wts = [J_tcp], [cfg.target_gain * d / (dist + cfg.target_softness)], [np.full(3, w_pos)]
+            damp = [np.full(3, cfg.target_damping)]
             if target.rotation is not None and cfg.axis_metric > 0:
-                Jw = Z.T  # angular Jacobian (3, 7): every joint moves the tcp
                 R_t = np.asarray(target.rotation, dtype=np.float64)
                 cosang = (np.trace(R_t.T @ R_tcp) - 1.0) / 2.0
-                rot_err = float(np.arccos(np.clip(cosang, -1.0, 1.0)))
-                for k in (2, 1):
-                    x = R_tcp[:, k]
-                    # d(R e_k)/dt = w x (R e_k): rows of the cross product of Jw's columns with x
-                    Jx = np.array([
-                        Jw[1] * x[2] - Jw[2] * x[1],
-                        Jw[2] * x[0] - Jw[0] * x[2],
-                        Jw[0] * x[1] - Jw[1] * x[0],
-                    ])
-                    e = R_t[:, k] - x
-                    en = float(np.linalg.norm(e))
-                    a = cfg.axis_gain * e / (en + cfg.axis_softness) - cfg.axis_damping * (Jx @ qd)
-                    M += cfg.axis_metric * (Jx.T @ Jx)
-                    f += cfg.axis_metric * (Jx.T @ a)
+                rot_err = float(np.arccos(min(max(cosang, -1.0), 1.0)))
+                # d(R e_k)/dt = w x (R e_k): for the axes k = z, y, rows of -[x]_x Jw
+                X = R_tcp[:, [2, 1]].T  # (2, 3)
+                Jx = -self._cross(X[:, None, :], Z[None, :, :]).transpose(0, 2, 1)  # (2, 3, 7)
+                E = R_t[:, [2, 1]].T - X
+                En = np.sqrt((E * E).sum(1))
+                rows.append(Jx.reshape(6, 7))
+                acc.append((cfg.axis_gain * E / (En[:, None] + cfg.axis_softness)).reshape(6))
+                wts.append(np.full(6, cfg.axis_metric))
+                damp.append(np.full(6, cfg.axis_damping))
+            J = np.concatenate(rows)
+            a = np.concatenate(acc) - np.concatenate(damp) * (J @ qd)
+            w = np.concatenate(wts)
+            M += (J.T * w) @ J
+            f += J.T @ (w * a)
 
         # --- collision avoidance: nearest obstacle point and the table, per sphere
         min_clear = np.inf
@@ -243,27 +243,29 @@ class RmpFlow:
             C = self._centres(H)
             ZxO = self._cross(Z, O)
             r = self.spheres.radii
-            dists = []
-            jacs = []
+            dists, dirs, pts, masks = [], [], [], []
             if have_obs:
-                P = np.asarray(obstacles, dtype=np.float64)
-                if len(P) > cfg.max_obstacle_points:
-                    P = P[:: int(np.ceil(len(P) / cfg.max_obstacle_points))]
+                P, P2 = self._obstacle_cache(obstacles)
                 # |c - p|^2 = |c|^2 - 2 c.p + |p|^2 as one GEMM: far cheaper than (S, N, 3) diffs
-                d2 = (C * C).sum(1)[:, None] - 2.0 * (C @ P.T) + (P * P).sum(1)[None, :]
+                d2 = (C * C).sum(1)[:, None] - 2.0 * (C @ P.T) + P2[None, :]
                 idx = np.argmin(d2, axis=1)
                 diff = C - P[idx]
                 centre_d = np.sqrt((diff * diff).sum(1))
-                n = diff / np.maximum(centre_d, 1e-9)[:, None]
                 dists.append(centre_d - r)
-                jacs.append(self._directional_jacobians(Z, ZxO, C, n, self._mask))
+                dirs.append(diff / np.maximum(centre_d, 1e-9)[:, None])
+                pts.append(C)
+                masks.append(self._mask)
             if cfg.table_enabled:
-                up = np.zeros_like(C)
-                up[:, 2] = 1.0
                 dists.append(C[:, 2] - r - cfg.table_height)
-                jacs.append(self._directional_jacobians(Z, ZxO, C, up, self._mask))
+                dirs.append(self._up)
+                pts.append(C)
+                masks.append(self._mask)
             x = np.concatenate(dists)
-            J = np.concatenate(jacs, axis=0)  # (L, 7)
+            if len(dists) == 1:
+                J = self._directional_jacobians(Z, ZxO, pts[0], dirs[0], masks[0])
+            else:  # obstacles and table leaves in one pass
+                J = self._directional_jacobians(Z, ZxO, np.concatenate(pts), np.concatenate(dirs),
+                                                np.concatenate(masks))  # (L, 7)
             xd = J @ qd
             k = int(np.argmin(x))
             min_clear = float(x[k])
@@ -315,6 +317,19 @@ class RmpFlow:
         if over > 1.0:
             qdd = qdd / over
         return RmpResult(qdd, p_tcp.copy(), pos_err, rot_err, min_clear, nearest)
+
+    def _obstacle_cache(self, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # The same cloud comes back every tick until the next MotionCommand: convert, stride and
+        # square it once per cloud, not once per tick.
+        if self._obs_key is not None and self._obs_key[0] is obstacles:
+            return self._obs_key[1], self._obs_key[2]
+        P = np.asarray(obstacles, dtype=np.float64)
+        if len(P) > self.cfg.max_obstacle_points:
+            P = P[:: int(np.ceil(len(P) / self.cfg.max_obstacle_points))]
+        P = np.ascontiguousarray(P)
+        P2 = (P * P).sum(1)
+        self._obs_key = (obstacles, P, P2)
+        return P, P2
 
     def tcp_pose(self, q: np.ndarray) -> np.ndarray:
         return self.kin.fk(np.asarray(q, dtype=np.float64), "tcp")
