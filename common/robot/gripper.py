@@ -188,29 +188,39 @@ def control_points(grasps: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------ point queries
 
 
-def _points_in_hand(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Points (P, 3) in base expressed in each hand frame: (N, P, 3)."""
+def _points_in_hand(poses: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (P, 3) in base expressed in each hand frame, as coordinate arrays x, y, z (N, P).
+
+    One (N, 3) x (3, P) product per axis; float32, because these arrays are large (200 grasps x
+    5000 points) and millimetre questions do not need more.
+    """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"expected points of shape (P, 3), got {points.shape}")
     R = poses[:, :3, :3]
     t = poses[:, :3, 3]
-    # p_local = R^T (p - t) = p R - t R (row vectors): one GEMM for all grasps at once.
-    n = poses.shape[0]
-    local = points @ R.transpose(1, 0, 2).reshape(3, 3 * n)  # (P, 3N): [p R_0 | p R_1 | ...]
-    local = local.reshape(points.shape[0], n, 3).transpose(1, 0, 2)
-    return local - np.einsum("ni,nij->nj", t, R)[:, None, :]
+    pts_t = points.T.astype(np.float32)
+    out = []
+    for axis in range(3):
+        # x_local = R[:, :, axis] . (p - t)
+        column = R[:, :, axis]
+        out.append(column.astype(np.float32) @ pts_t - np.einsum("nc,nc->n", column, t).astype(np.float32)[:, None])
+    return out[0], out[1], out[2]
 
 
-def _box_signed_distance(local: np.ndarray, box: HandBox) -> np.ndarray:
-    q = np.abs(local - box.center) - box.half_extents
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
-    inside = np.minimum(q.max(axis=-1), 0.0)
+def _inside_box(local: tuple[np.ndarray, np.ndarray, np.ndarray], box: HandBox, margin: float) -> np.ndarray:
+    inside = None
+    for axis in range(3):
+        test = np.abs(local[axis] - np.float32(box.center[axis])) <= np.float32(box.half_extents[axis] + margin)
+        inside = test if inside is None else inside & test
+    return inside
+
+
+def _box_signed_distance(local: tuple[np.ndarray, np.ndarray, np.ndarray], box: HandBox) -> np.ndarray:
+    q = [np.abs(local[a] - np.float32(box.center[a])) - np.float32(box.half_extents[a]) for a in range(3)]
+    outside = np.sqrt(sum(np.maximum(qa, 0.0) ** 2 for qa in q))
+    inside = np.minimum(np.maximum(np.maximum(q[0], q[1]), q[2]), 0.0)
     return outside + inside
-
-
-def _inside_box(local: np.ndarray, box: HandBox, margin: float) -> np.ndarray:
-    return np.all(np.abs(local - box.center) <= box.half_extents + margin, axis=-1)
 
 
 def points_in_closing_region(grasps: np.ndarray, points: np.ndarray,
@@ -226,7 +236,7 @@ def gripper_collision(grasps: np.ndarray, points: np.ndarray, width: float = MAX
     """(N,) bool: does any point lie in the palm or a finger (boxes grown by margin) of each grasp."""
     poses, single = _as_poses(grasps)
     local = _points_in_hand(poses, points)
-    hit = np.zeros(local.shape[:2], dtype=bool)
+    hit = np.zeros(local[0].shape, dtype=bool)
     for box in gripper_boxes(width):
         hit |= _inside_box(local, box, margin)
     result = hit.any(axis=1)
@@ -245,6 +255,9 @@ def gripper_min_distance(grasps: np.ndarray, points: np.ndarray,
         result = np.full(poses.shape[0], np.inf)
         return result[0] if single else result
     local = _points_in_hand(poses, points)
-    d = np.min([_box_signed_distance(local, box) for box in gripper_boxes(width)], axis=0)
-    result = d.min(axis=1)
+    d = None
+    for box in gripper_boxes(width):
+        db = _box_signed_distance(local, box)
+        d = db if d is None else np.minimum(d, db)
+    result = d.min(axis=1).astype(np.float64)
     return result[0] if single else result

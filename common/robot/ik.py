@@ -12,15 +12,16 @@ project's CPUs the cost of numpy is the number of calls, not the arithmetic:
 
     dq = J^T (J J^T + lambda I)^-1 (e - J k d) + k d,     d = q_ref - q
 
-e is the 6-D pose error (position in base; rotation as the axis-angle of R_target R^T in base),
+e is the 6-D pose error in base (position; rotation as sin(angle) * axis of R_target R^T),
 lambda = LAMBDA_SCALE * |e|^2 + LAMBDA_MIN damps far from the target and vanishes near it (so
 the last iterations are Gauss-Newton steps), and k d is a null-space pull toward q_ref (the seed)
 that keeps the 7th degree of freedom near the seed. Each step is scaled to at most MAX_STEP rad
 and q is clamped into the joint limits. Targets that have not converged after max_iters are
-retried from several starts each (perturbed seeds and uniform ones), all failures of a round in
-one batch: a numpy call on 200 rows costs about what it costs on 2000, so parallel candidates
-are nearly free while every extra sequential iteration is not. Unreachable targets end with success False and their best
-errors; nothing raises for them.
+retried from several starts each (where they stopped, perturbed seeds, uniform ones), all
+failures of a round in one batch: a numpy call on 200 rows costs about what it costs on 2000,
+so parallel candidates are nearly free while every extra sequential iteration is not.
+Unreachable or non-finite targets end with success False and their best errors; nothing raises
+for them.
 """
 
 from __future__ import annotations
@@ -201,6 +202,11 @@ def solve_ik(kin: PandaKinematics, targets: np.ndarray, q_seed: np.ndarray, fram
     rng = np.random.default_rng() if rng is None else rng
     seeds = limits.clip(_as_seeds(q_seed, n))
     lo, hi = limits.q_min, limits.q_max
+    # A NaN target must not poison the batch: solve the seed's own pose instead, report failure.
+    broken = ~np.all(np.isfinite(targets), axis=(1, 2))
+    if broken.any():
+        targets = targets.copy()
+        targets[broken] = kin.fk_batch(seeds[broken], frame)
     target = _target_soa(targets)
 
     q, success, pos_err, rot_err, iters = _dls(kin, frame, target, seeds, seeds, lo, hi,
@@ -231,6 +237,8 @@ def solve_ik(kin: PandaKinematics, targets: np.ndarray, q_seed: np.ndarray, fram
         better = s2[pick] | (p2[pick] + r2[pick] < pos_err[failed] + rot_err[failed])
         idx, pick = failed[better], pick[better]
         q[idx], success[idx], pos_err[idx], rot_err[idx] = q2[pick], s2[pick], p2[pick], r2[pick]
+    success[broken] = False
+    pos_err[broken] = rot_err[broken] = np.inf
     return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err, iters=iters)
 
 

@@ -63,10 +63,11 @@ def test_unreachable_targets_fail_without_raising(kin):
     far = np.tile(np.eye(4), (3, 1, 1))
     far[:, :3, 3] = [[2.0, 0.0, 0.5], [0.0, 0.0, -1.5], [0.0, 3.0, 0.0]]
     reachable = kin.fk(Q_HOME, "hand")
-    targets = np.concatenate([far, reachable[None]])
+    nan = np.full((1, 4, 4), np.nan)
+    targets = np.concatenate([far, reachable[None], nan])
     result = solve_ik(kin, targets, Q_HOME, rng=np.random.default_rng(3))
-    np.testing.assert_array_equal(result.success, [False, False, False, True])
-    assert np.all(result.pos_err[:3] > 0.5)
+    np.testing.assert_array_equal(result.success, [False, False, False, True, False])
+    assert np.all(result.pos_err[:3] > 0.5) and result.pos_err[4] == np.inf
     assert np.all(np.isfinite(result.q)) and np.all(PANDA.within(result.q))
 
 
