@@ -244,9 +244,11 @@ def object_grip_pose(grip: str, obj: ObjectSpec, params: HandParams) -> np.ndarr
         if grip == "side":
             p = np.array([x, 0.0, depth / 2 + 0.001])
         else:
+            # The fist holds the last 35 % (at most a hand's width) of the object's -x end; the
+            # rest leaves it on the thumb side.
             length = ext_palm[1]
-            y = 0.045 * s - length / 2 if length > 0.1 * s else -0.005 * s
-            p = np.array([x, y, depth / 2 + 0.001])
+            y_end = min(0.045 * s, -0.045 * s + 0.35 * length)
+            p = np.array([x, y_end - length / 2, depth / 2 + 0.001])
     return make_transform(R, p)
 
 

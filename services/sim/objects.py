@@ -370,10 +370,10 @@ def _build_pen(s):
 
 
 def _build_spoon(s):
+    # Handle on +x: the giver holds the bowl end and offers the handle.
     s.ellipsoid("bowl", (0.03, 0.02, 0.005), (0, 0, 0), surface="shiny")
-    rot = _rot("y", -7)
-    s.box("handle", (0.06, 0.006, 0.001), (-0.088, 0, 0.0075), rot)
-    s.box("neck", (0.012, 0.004, 0.001), (-0.032, 0, 0.002), _rot("y", -10))
+    s.box("handle", (0.06, 0.006, 0.001), (0.088, 0, 0.0075), _rot("y", 7))
+    s.box("neck", (0.012, 0.004, 0.001), (0.032, 0, 0.002), _rot("y", 10))
 
 
 def _build_remote(s):
@@ -411,16 +411,16 @@ def _build_credit_card(s):
 
 
 def _build_fork(s):
-    s.box("handle", (0.06, 0.006, 0.00125), (-0.075, 0, 0.0045), _rot("y", -5))
-    s.box("neck", (0.012, 0.004, 0.00125), (-0.005, 0, 0.0))
-    s.box("head", (0.0075, 0.0125, 0.001), (0.0145, 0, 0))
+    s.box("handle", (0.06, 0.006, 0.00125), (0.075, 0, 0.0045), _rot("y", 5))
+    s.box("neck", (0.012, 0.004, 0.00125), (0.005, 0, 0.0))
+    s.box("head", (0.0075, 0.0125, 0.001), (-0.0145, 0, 0))
     for k in range(4):
-        s.box(f"tine{k}", (0.0175, 0.00175, 0.001), (0.0395, -0.0105 + k * 0.007, 0))
+        s.box(f"tine{k}", (0.0175, 0.00175, 0.001), (-0.0395, -0.0105 + k * 0.007, 0))
 
 
 def _build_table_knife(s):
-    s.box("handle", (0.05, 0.009, 0.005), (-0.05, 0, 0), rgba=BLACK, surface="dark")
-    s.box("blade", (0.06, 0.01, 0.00075), (0.06, 0.001, -0.002), rgba=STEEL, surface="shiny")
+    s.box("handle", (0.05, 0.009, 0.005), (0.05, 0, 0), rgba=BLACK, surface="dark")
+    s.box("blade", (0.06, 0.01, 0.00075), (-0.06, 0.001, -0.002), rgba=STEEL, surface="shiny")
 
 
 def _build_pump_bottle(s):
@@ -521,88 +521,88 @@ def _spec(name, group, mass, extents, rgba, modelled_as, *, dark=False, shiny=Fa
 _LIST = [
     # Household-A
     _spec("newspaper", "household_a", 0.20, (0.38, 0.29, 0.006), (0.85, 0.85, 0.82, 1),
-          "3 panels (folded broadsheet) on soft hinges", deformable=True, grips=("end", "pinch_top"),
+          "3 panels (folded broadsheet) on soft hinges", deformable=True, grips=("end",),
           grasp=_g((0.365, 0, 0), MINUS_X, Z)),
     _spec("medicine_box", "household_a", 0.04, (0.11, 0.06, 0.03), (0.95, 0.95, 0.97, 1),
-          "box", grips=("pinch_top", "side", "palm_up"), grasp=_g((0, 0, 0.005), DOWN, Y)),
+          "box", grips=("palm_up",), grasp=_g((0, 0, 0.005), DOWN, Y)),
     _spec("mug", "household_a", 0.33, (0.118, 0.082, 0.095), BLACK,
           "16-box hollow wall, disc base, 3-capsule handle", dark=True, shiny=True,
-          grips=("side", "palm_up"), grasp=_g((-0.039, 0, 0.075), DOWN, X)),
+          grips=("palm_up",), grasp=_g((-0.039, 0, 0.075), DOWN, X)),
     _spec("plate", "household_a", 0.50, (0.262, 0.262, 0.022), WHITE,
           "disc base, 24-box sloped rim, 24-box flat lip", shiny=True, grips=("end", "palm_up"),
           grasp=_g((0.129, 0, 0.0175), MINUS_X, Z)),
     _spec("toothpaste", "household_a", 0.12, (0.19, 0.05, 0.025), (0.9, 0.25, 0.25, 1),
-          "box tube, crimp, cylinder cap", grips=("end", "pinch_top", "palm_up"),
-          grasp=_g((0.0, 0, 0), DOWN, Y)),
+          "box tube, crimp, cylinder cap", grips=("end",),
+          grasp=_g((0.05, 0, 0), DOWN, Y)),
     _spec("pen", "household_a", 0.012, (0.14, 0.01, 0.0122), BLACK,
-          "capsule barrel, box clip", dark=True, grips=("end", "pinch_top"),
-          grasp=_g((0.02, 0, 0), DOWN, Y)),
+          "capsule barrel, box clip", dark=True, grips=("end",),
+          grasp=_g((0.05, 0, 0), DOWN, Y)),
     _spec("spoon", "household_a", 0.035, (0.178, 0.04, 0.021), STEEL,
-          "ellipsoid bowl, tilted box handle", shiny=True, grips=("end", "pinch_top"),
-          grasp=_g((-0.088, 0, 0.0075), MINUS_Y, (0.122, 0, 0.993))),
+          "ellipsoid bowl, tilted box handle", shiny=True, grips=("end",),
+          grasp=_g((0.088, 0, 0.0075), MINUS_Y, (-0.122, 0, 0.993))),
     _spec("remote", "household_a", 0.12, (0.19, 0.05, 0.0235), BLACK,
-          "box with buttons", dark=True, grips=("end", "side", "palm_up"),
-          grasp=_g((0.03, 0, 0), DOWN, Y)),
+          "box with buttons", dark=True, grips=("end",),
+          grasp=_g((0.05, 0, 0), DOWN, Y)),
     _spec("scissors", "household_a", 0.08, (0.192, 0.078, 0.006), STEEL,
-          "2 box blades, 16-capsule finger rings, pivot", shiny=True, grips=("end", "pinch_top"),
+          "2 box blades, 16-capsule finger rings, pivot", shiny=True, grips=("end",),
           grasp=_g((0.05, 0, 0), DOWN, Y)),
     _spec("hand_towel", "household_a", 0.10, (0.50, 0.30, 0.004), (0.35, 0.55, 0.8, 1),
-          "6 panels on soft fold + twist hinges", deformable=True, grips=("end", "pinch_top"),
+          "6 panels on soft fold + twist hinges", deformable=True, grips=("end",),
           grasp=_g((0.485, 0, 0), MINUS_X, Z)),
     # Household-B
     _spec("disposable_bottle", "household_b", 0.52, (0.065, 0.065, 0.214), (0.75, 0.85, 0.95, 1),
-          "cylinders: body, shoulder, neck, cap", shiny=True, grips=("side", "end"),
-          grasp=_g((0, 0.005, 0.08), MINUS_Y, X)),
+          "cylinders: body, shoulder, neck, cap", shiny=True, grips=("side",),
+          grasp=_g((0, 0, 0.19), DOWN, X)),
     _spec("dish_bowl", "household_b", 0.30, (0.155, 0.155, 0.066), (0.9, 0.88, 0.8, 1),
-          "disc foot, 2 rings of 20 boxes (hollow wall)", shiny=True, grips=("palm_up", "side"),
+          "disc foot, 2 rings of 20 boxes (hollow wall)", shiny=True, grips=("palm_up",),
           grasp=_g((-0.0665, 0, 0.05), DOWN, X)),
     _spec("credit_card", "household_b", 0.005, (0.0856, 0.054, 0.00076), (0.15, 0.35, 0.65, 1),
-          "box 0.76 mm thick", grips=("pinch_top", "end"),
+          "box 0.76 mm thick", grips=("end",),
           grasp=_g((0.03, 0, 0), MINUS_X, Z)),
     _spec("fork", "household_b", 0.045, (0.192, 0.025, 0.0125), STEEL,
-          "box handle, head and 4 tines", shiny=True, grips=("end", "pinch_top"),
-          grasp=_g((-0.075, 0, 0.0045), MINUS_Y, (0.087, 0, 0.996))),
+          "box handle, head and 4 tines", shiny=True, grips=("end",),
+          grasp=_g((0.075, 0, 0.0045), MINUS_Y, (-0.087, 0, 0.996))),
     _spec("table_knife", "household_b", 0.08, (0.22, 0.021, 0.01), STEEL,
           "box handle (dark), thin box blade (shiny)", shiny=True, grips=("end",),
-          grasp=_g((-0.06, 0, 0), DOWN, Y)),
+          grasp=_g((0.06, 0, 0), DOWN, Y)),
     _spec("pump_bottle", "household_b", 0.35, (0.082, 0.07, 0.195), (0.55, 0.75, 0.55, 1),
-          "cylinder body, collar, stem, box head, nozzle", grips=("side", "palm_up"),
+          "cylinder body, collar, stem, box head, nozzle", grips=("palm_up",),
           grasp=_g((0, 0.005, 0.07), MINUS_Y, X)),
     _spec("plastic_container", "household_b", 0.15, (0.175, 0.125, 0.068), (0.92, 0.94, 0.95, 1),
-          "box tub with lid", shiny=True, grips=("palm_up", "side"),
+          "box tub with lid", shiny=True, grips=("end",),
           grasp=_g((0.07, 0, 0.034), MINUS_X, Z)),
     _spec("letter", "household_b", 0.015, (0.24, 0.11, 0.002), (0.97, 0.96, 0.92, 1),
-          "box 2 mm thick", grips=("pinch_top", "end"), grasp=_g((0.1, 0, 0), MINUS_X, Z)),
+          "box 2 mm thick", grips=("end",), grasp=_g((0.1, 0, 0), MINUS_X, Z)),
     _spec("cell_phone", "household_b", 0.17, (0.147, 0.071, 0.008), BLACK,
-          "box body, glass screen box", dark=True, shiny=True, grips=("side", "pinch_top", "palm_up"),
+          "box body, glass screen box", dark=True, shiny=True, grips=("end",),
           grasp=_g((0.05, 0, 0.0005), MINUS_X, Z)),
     _spec("book", "household_b", 0.40, (0.23, 0.155, 0.03), (0.6, 0.15, 0.15, 1),
-          "boxes: pages, covers, spine", grips=("palm_up", "side", "end"),
+          "boxes: pages, covers, spine", grips=("end",),
           grasp=_g((0.098, 0, 0), MINUS_X, Z)),
     _spec("toothbrush", "household_b", 0.02, (0.185, 0.013, 0.019), (0.2, 0.7, 0.6, 1),
-          "capsule handle, box head, bristles", grips=("end", "pinch_top"),
-          grasp=_g((-0.04, 0, 0), DOWN, Y)),
+          "capsule handle, box head, bristles", grips=("end",),
+          grasp=_g((0.02, 0, 0), DOWN, Y)),
     _spec("magazine", "household_b", 0.25, (0.275, 0.21, 0.005), (0.8, 0.5, 0.3, 1),
-          "3 panels on stiffer hinges", deformable=True, grips=("end", "pinch_top"),
+          "3 panels on stiffer hinges", deformable=True, grips=("end",),
           grasp=_g((0.26, 0, 0), MINUS_X, Z)),
     _spec("hand_sanitizer", "household_b", 0.12, (0.055, 0.035, 0.135), (0.7, 0.85, 0.95, 1),
-          "box bottle, cylinder cap", shiny=True, grips=("side", "pinch_top", "palm_up"),
+          "box bottle, cylinder cap", shiny=True, grips=("palm_up",),
           grasp=_g((0.006, 0, 0.05), MINUS_X, Y)),
     _spec("small_pillow", "household_b", 0.25, (0.47, 0.25, 0.10), (0.75, 0.6, 0.8, 1),
-          "3 boxes on soft hinges, compliant contact", deformable=True, grips=("pinch_top", "palm_up"),
+          "3 boxes on soft hinges, compliant contact", deformable=True, grips=("palm_up",),
           grasp=_g((0.22, 0, 0.04), MINUS_X, Z)),
     _spec("t_shirt", "household_b", 0.16, (0.56, 0.36, 0.008), (0.85, 0.2, 0.2, 1),
-          "4 torso panels + sleeve flap on soft hinges", deformable=True, grips=("end", "pinch_top"),
+          "4 torso panels + sleeve flap on soft hinges", deformable=True, grips=("end",),
           grasp=_g((0.545, 0, 0), MINUS_X, Z)),
     # The systematic evaluation
     _spec("banana", "systematic", 0.066, (0.203, 0.054, 0.035), (0.95, 0.85, 0.25, 1),
-          "5 capsules on an arc, stem", grips=("end", "side", "palm_up"),
-          grasp=_g((0, 0.0005, 0), DOWN, Y)),
+          "5 capsules on an arc, stem", grips=("end",),
+          grasp=_g((0.055, 0.009, 0), DOWN, Y)),
     _spec("mayo_bottle", "systematic", 0.06, (0.068, 0.038, 0.13), (0.95, 0.93, 0.85, 1),
-          "box + 2 cylinders (stadium body), cap", grips=("side", "pinch_top", "palm_up"),
+          "box + 2 cylinders (stadium body), cap", grips=("pinch_top",),
           grasp=_g((0.006, 0, 0.05), MINUS_X, Y)),
     _spec("cereal_box", "systematic", 0.15, (0.19, 0.065, 0.27), (0.85, 0.55, 0.15, 1),
-          "box", grips=("side", "palm_up"), grasp=_g((0, 0, 0.115), DOWN, Y)),
+          "box", grips=("side",), grasp=_g((0, 0, 0.115), DOWN, Y)),
     # Clutter for the bin
     _spec("clutter_can", "clutter", 0.015, (0.066, 0.066, 0.122), (0.8, 0.8, 0.82, 1),
           "cylinder (empty can)", shiny=True, grasp=_g((0.004, 0, 0), MINUS_X, Y)),
