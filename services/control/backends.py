@@ -181,7 +181,7 @@ class RealtimeLoop:
 
     def anchor(self, q_d: np.ndarray) -> None:
         """At the start of a libfranka motion: commands must begin at the robot's own q_d."""
-        self.controller.interp.reset(np.asarray(q_d, dtype=np.float64))
+        self.controller.anchor(q_d)
 
     def tick(self, q: np.ndarray, dq: np.ndarray, dt: float) -> np.ndarray:
         now = self.clock.now_ns()

@@ -121,6 +121,7 @@ class Controller:
         self._gripper_action = "keep"
         self._home_tcp = PoseTarget.from_hand_pose(self.kin.fk(limits.q_home, "hand"), self.rmp.hand_to_tcp)
         self.last_rmp = None
+        self._snapshot: tuple[float, Setpoint] = (0.0, self.interp.setpoint)
 
     # ================================================================ inputs
 
@@ -166,6 +167,14 @@ class Controller:
         self.safety.state(stamp_ns)
         if not self.interp.initialised:
             self.interp.reset(ms.q)
+            self._snapshot = (self.t, self.interp.setpoint)
+
+    def anchor(self, q: np.ndarray) -> None:
+        """Restart the commanded state at rest at q (a real arm's q_d when its loop starts)."""
+        self.interp.reset(np.asarray(q, dtype=np.float64))
+        self._snapshot = (self.t, self.interp.setpoint)
+        if not isinstance(self._ref, _Brake):
+            self._ref = _Brake("anchored")
 
     def take_gripper_requests(self) -> list[GripperRequest]:
         out, self._gripper_out = self._gripper_out, []
@@ -194,22 +203,24 @@ class Controller:
                 self._path_key = key
                 # Continue from the path point nearest the commanded state: a path resumed after a
                 # stop must not run back to its first point.
-                k = int(np.argmin(np.max(np.abs(path - self.interp.q), axis=1)))
+                t0, sp = self._snapshot
+                k = int(np.argmin(np.max(np.abs(path - sp.q), axis=1)))
                 try:
-                    chain = plan_through(path[k:], self.interp.lim, start=self.interp.setpoint,
+                    chain = plan_through(path[k:], self.interp.lim, start=sp,
                                          speed_scale=self.cfg.interp.path_speed_scale)
                 except ValueError as exc:
                     self._set_mode("follow_path", "failed")
                     self._ref = _Brake(str(exc))
                     return
                 self._set_mode("follow_path", "moving")
-                self._ref = _Follow(chain, self.t)
+                self._ref = _Follow(chain, t0)
         elif mode == "grasp_line":
             key = cmd.grasp_id if cmd.grasp_id is not None else (cmd.target.position, cmd.target.quaternion)
             finished = key == self._grasp_key and self.mode == "grasp_line" and self.phase in ("done", "failed")
             if (changed or key != self._grasp_key) and not finished:
                 self._grasp_key = key
-                plan = plan_grasp_line(self.kin, self.interp.lim, self.interp.setpoint,
+                t0, sp = self._snapshot
+                plan = plan_grasp_line(self.kin, self.interp.lim, sp,
                                        pose_to_matrix(cmd.target), pose_to_matrix(cmd.retreat), self.cfg.grasp)
                 self._grasp = plan
                 if not plan.ok:
@@ -221,7 +232,7 @@ class Controller:
                     self._gripper_out.append(GripperRequest("move", _GRIPPER_OPEN, self.cfg.grasp.close_speed))
                 self._gripper_action = "open"
                 self._set_mode("grasp_line", "moving")
-                self._ref = _Follow(plan.approach, self.t)
+                self._ref = _Follow(plan.approach, t0)
 
     def _set_mode(self, mode: str, phase: str) -> None:
         if (mode, phase) != (self.mode, self.phase):
@@ -271,6 +282,7 @@ class Controller:
         if (self.allow_resync and fresh and self.interp.at_rest()
                 and float(np.max(np.abs(ms.q - self.interp.q))) > self.cfg.safety.resync_tolerance):
             self.interp.reset(ms.q)
+            self._snapshot = (self.t, self.interp.setpoint)
 
     def _rmp_tick(self) -> None:
         if self.t - self._last_rmp_t < 1.0 / self.cfg.rmp.rate_hz - 1e-9 and isinstance(self._ref, _Track):
@@ -280,7 +292,8 @@ class Controller:
             self.rmp.posture = np.array(self.limits.q_home)
         else:
             target = self._target
-        q, dq = self.interp.q, self.interp.dq
+        t0, sp = self._snapshot
+        q, dq = sp.q, sp.dq
         res = self.rmp.evaluate(q, dq, target, self._obstacles, home=self.mode == "home")
         self.last_rmp = res
         # The velocity the RMP acceleration gives after one RMP period: ruckig follows it with
@@ -288,9 +301,9 @@ class Controller:
         # T: the RMP period actually seen (ticks land on robot states, not on an exact grid).
         T = 1.0 / self.cfg.rmp.rate_hz
         if isinstance(self._ref, _Track):
-            T = min(max(self.t - self._ref.t, 0.5 * T), 4.0 * T)
-        self._ref = _Track(dq + res.qdd * T, self.t, T)
-        self._last_rmp_t = self.t
+            T = min(max(t0 - self._ref.t, 0.5 * T), 4.0 * T)
+        self._ref = _Track(dq + res.qdd * T, t0, T)
+        self._last_rmp_t = t0
         if self.mode == "home":
             near = float(np.max(np.abs(q - self.limits.q_home))) < 0.02
             self.phase = "reached" if near else "moving"
@@ -318,7 +331,11 @@ class Controller:
             self._width_hist = [(t, w) for t, w in self._width_hist if self.t - t <= g.settle_s]
             elapsed = self.t - self._close_started_t
             widths = [w for _, w in self._width_hist]
-            settled = (elapsed >= g.settle_s + 0.05 and len(widths) > 1
+            # Closed = the width stopped changing after it moved (or the gripper says grasped).
+            # A gripper whose width is read only between blocking calls (libfranka's) looks
+            # still while closing; without the "moved" part it would count as closed at once.
+            moved = self.measured.grasped or self.measured.gripper_width < _GRIPPER_OPEN - 0.005
+            settled = (moved and elapsed >= g.settle_s + 0.05 and len(widths) > 1
                        and max(widths) - min(widths) < 0.001)
             if settled or elapsed >= g.close_timeout_s:
                 self.phase = "retreating"
@@ -344,6 +361,8 @@ class Controller:
         else:
             sp = ip.brake(dt)
         self.t = t_next
+        # (time, state) as one object: the update side plans from it while this thread goes on
+        self._snapshot = (t_next, Setpoint(sp.q, sp.dq, sp.ddq))
         lim = self.limits
         if (np.any(sp.q < lim.q_min) or np.any(sp.q > lim.q_max) or np.any(np.abs(sp.dq) > lim.v_max)
                 or np.any(np.abs(sp.ddq) > lim.a_max)):

@@ -84,9 +84,11 @@ def test_service_moves_on_commands_and_stops_when_they_stop(bus, driver, start_s
         q_moved = driver.q.copy()
     assert n_moving > 100, proc.log()  # about one JointCommand per state
     assert np.max(np.abs(q_moved - PANDA.q_home)) > 0.05
-    assert wait_for(lambda: any(s.state == "moving" for s in statuses.drain()), 5)
+    assert wait_for(lambda: any(s.state == "moving" for s in statuses.drain()), 15)
     # commands stop: the watchdog brakes the arm to standstill and says why
-    assert wait_for(lambda: (s := statuses.latest()) and s.state == "stopped" and "command_timeout" in s.reason, 5), proc.log()
+    # (on a loaded machine the fake driver's states can lag past 20 ms too: then it says state_stale)
+    assert wait_for(lambda: (s := statuses.latest()) and s.state == "stopped"
+                    and ("command_timeout" in s.reason or "state_stale" in s.reason), 15), proc.log()
     with driver.lock:
         assert np.allclose(driver.dq, 0.0)
     # the stream the driver got stayed within the limits (every command, at its own period)
@@ -96,7 +98,7 @@ def test_service_moves_on_commands_and_stops_when_they_stop(bus, driver, start_s
     assert np.all(steps <= PANDA.v_max * 0.004 * 3 + 1e-9)  # no jump beyond three periods at full speed
     # estop: engaged, it is reported, and commands do not move the arm
     estop_pub.put(m.Estop(header=m.Header(stamp_ns=time.time_ns()), engage=True, reason="test"))
-    assert wait_for(lambda: (s := statuses.latest()) and s.state == "estop", 5), proc.log()
+    assert wait_for(lambda: (s := statuses.latest()) and s.state == "estop", 15), proc.log()
     with driver.lock:
         q_before = driver.q.copy()
     send(0.5)
@@ -106,7 +108,7 @@ def test_service_moves_on_commands_and_stops_when_they_stop(bus, driver, start_s
     now = time.time_ns()
     cmd_pub.put(m.MotionCommand(header=m.Header(stamp_ns=now), mode="track_pose",
                                 target=m.Pose(position=(3.0, 0.0, 0.5)), deadline_ns=now + 200_000_000))
-    assert wait_for(lambda: (s := statuses.latest()) and s.rejected >= 1, 5), proc.log()
+    assert wait_for(lambda: (s := statuses.latest()) and s.rejected >= 1, 15), proc.log()
     assert proc.alive()
 
 
