@@ -15,7 +15,7 @@ from common.launch import Stack
 from common.recording import inspect, replay
 from tests.support import wait_for
 
-SCENARIO = "systematic_banana_0"
+SCENARIO = "systematic_banana_flat"
 
 
 @pytest.mark.slow
