@@ -105,6 +105,7 @@ class Controller:
         self.rejections: Counter[str] = Counter()
         self.last_rejection: Rejection | None = None
         self.limit_hits = 0
+        self.counters: Counter[str] = Counter()  # for the service's metrics
         self.measured = _Measured()
         self._ref: _Track | _Follow | _Brake = _Brake("start")
         self._cmd: m.MotionCommand | None = None
@@ -296,6 +297,9 @@ class Controller:
         q, dq = sp.q, sp.dq
         res = self.rmp.evaluate(q, dq, target, self._obstacles, home=self.mode == "home")
         self.last_rmp = res
+        self.counters["rmp_ticks"] += 1
+        if res.saturation > 1.0:
+            self.counters["rmp_saturated"] += 1  # asked for more acceleration than the limits give
         # The velocity the RMP acceleration gives after one RMP period: ruckig follows it with
         # its own (jerk-limited) acceleration, reaching it within the period.
         # T: the RMP period actually seen (ticks land on robot states, not on an exact grid).

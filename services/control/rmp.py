@@ -7,21 +7,25 @@ joints and resolved there:
 
     f = sum_i J_i^T M_i (a_i - Jdot_i qdot),   M = sum_i J_i^T M_i J_i,   qddot = M^+ f.
 
-Leaves (parameters and their meaning in `RmpConfig`, starting values from RMP2's Franka config):
+Leaves (parameters and their meaning in `RmpConfig`, starting values from RMP2's Franka config;
+the attractor gains are scaled down from RMP2's 50 / 70 to 10 / 20 because the Panda's joint
+acceleration limits cannot give 50 m/s^2 at the tcp, and a saturated attractor loses its damping
+and oscillates: the resolved acceleration is scaled into the planning limits as a whole vector):
 - target attractor on the tcp position: a = g d / (|d| + s) - k xdot, metric heavier near the target;
 - two axis attractors (hand z = approach, hand y = finger axis) for the orientation;
 - collision avoidance for each control sphere against its nearest obstacle point (the hand points
   of MotionCommand.obstacles) and against the table plane: a 1-D distance leaf
   a = g exp(-d/l) - (approach damping), metric (1 - d/r)^2 / d inside r, zero beyond;
 - joint-limit barriers and a joint-velocity cap, in joint space;
-- c-space damping and a weak posture spring toward home (resolves the arm's redundancy).
+- c-space damping and a weak posture spring toward home (resolves the arm's redundancy); in
+  `home` mode the posture leaf becomes a primary task.
 
 Approximations (for speed; one tick with 500 obstacle points stays well under a millisecond):
 - Jdot qdot is neglected for every leaf (the curvature terms); at the speeds of a handover the
   velocity-dependent part they carry is small against the damping terms, and the last stage
   (ruckig) bounds what the resulting acceleration can do anyway;
 - each control sphere sees only its nearest obstacle point (not every point within range);
-- the control spheres are a coarse subset (about half, 26) of common/robot/collision.py's
+- the control spheres are a coarse subset (28 of 44) of common/robot/collision.py's
   SphereModel on links 3..7, hand and fingers; obstacle clouds over `max_obstacle_points` are
   strided down.
 
@@ -107,6 +111,7 @@ class RmpResult:
     rotation_error: float  # rad, between tcp and target orientation (0 without a rotation target)
     min_clearance: float  # m, smallest sphere-to-obstacle/table distance (inf when none)
     nearest_sphere: int
+    saturation: float = 1.0  # > 1: the resolved acceleration was scaled down by this factor
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -316,7 +321,7 @@ class RmpFlow:
         over = float(np.max(np.abs(qdd) / bound))
         if over > 1.0:
             qdd = qdd / over
-        return RmpResult(qdd, p_tcp.copy(), pos_err, rot_err, min_clear, nearest)
+        return RmpResult(qdd, p_tcp.copy(), pos_err, rot_err, min_clear, nearest, max(over, 1.0))
 
     def _obstacle_cache(self, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # The same cloud comes back every tick until the next MotionCommand: convert, stride and

@@ -74,6 +74,11 @@ class ControlService(Service):
             self.backend.gripper(req)
         if now_ns >= self._next_status_ns:
             self._next_status_ns = now_ns + int(1e9 / self.config.status_hz)
+            c = self.controller
+            for k, v in list(c.counters.items()) + [("rejected_total", c.rejected), ("limit_hits", c.limit_hits),
+                                                    ("safety_stops", c.safety.stops),
+                                                    ("ruckig_failures", c.interp.failures)]:
+                self.metrics.counters[k] = int(v)
             self.status_pub.put(m.ControlStatus(header=self.header("status"), **self.controller.status_fields()))
 
     def _sim_tick(self, timeout: float) -> bool:
