@@ -86,6 +86,38 @@ class DepthBias:
                    float(rng.uniform(-cfg.systematic_scale, cfg.systematic_scale)))
 
 
+class NoiseBank:
+    """Pre-drawn noise fields, served as randomly offset windows.
+
+    Drawing 230k Gaussian samples costs ~3.5 ms a frame on this machine; windows at a random
+    offset into a few larger pre-drawn fields cost nothing and are still a fresh-looking field
+    each frame (the offset comes from the episode's rng, so runs stay reproducible).
+    """
+
+    PAD = 61
+
+    def __init__(self, rng: np.random.Generator, height: int, width: int, fields: int = 3):
+        shape = (fields, height + self.PAD, width + self.PAD)
+        self.rng = rng
+        self.height, self.width = height, width
+        self._normal = rng.standard_normal(shape, dtype=np.float32)
+        self._uniform = rng.random(shape, dtype=np.float32)
+
+    def _window(self, bank: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        if shape != (self.height, self.width):
+            raise ValueError(f"noise bank is for {self.height}x{self.width}, not {shape}")
+        k, dy, dx = self.rng.integers(0, (bank.shape[0], self.PAD, self.PAD))
+        win = bank[k, dy:dy + shape[0], dx:dx + shape[1]]
+        # flip some windows too, so the same samples rarely sit at the same pixel twice
+        return win[::-1] if (dy + dx) & 1 else win
+
+    def normal(self, shape: tuple[int, int]) -> np.ndarray:
+        return self._window(self._normal, shape)
+
+    def uniform(self, shape: tuple[int, int]) -> np.ndarray:
+        return self._window(self._uniform, shape)
+
+
 def _edges(z: np.ndarray, jump: float) -> tuple[np.ndarray, np.ndarray]:
     """Pixels next to a depth step larger than `jump`, and the farther depth across the step."""
     edge = np.zeros(z.shape, bool)
@@ -116,12 +148,14 @@ def kinect_depth(
     shiny_mask: np.ndarray | None = None,
     min_depth_m: float = 0.25,
     max_depth_m: float = 2.21,
+    bank: NoiseBank | None = None,
 ) -> np.ndarray:
     """Ideal z-depth (m, float) -> uint16 millimetres as an Azure Kinect would return it.
 
     `invalid_mask` marks pixels of surfaces flagged dark (always eligible for dropout) and
     `shiny_mask` those flagged shiny; both come from a segmentation pass when the scene has
-    such surfaces (else None). 0 means no depth.
+    such surfaces (else None). 0 means no depth. `bank` (optional) serves the per-pixel noise
+    from pre-drawn fields instead of drawing it anew (the sim service's fast path).
     """
     z = depth_m.astype(np.float32, copy=True)
     if cfg.enabled:
@@ -141,7 +175,8 @@ def kinect_depth(
         # Random error growing with range (std scales as 1 + growth (z - 1)), then the
         # episode's systematic offset and scale error.
         std = cfg.random_std_m * np.maximum(1.0 + cfg.random_std_growth * (z - 1.0), 0.25)
-        z += std * rng.standard_normal(z.shape, dtype=np.float32)
+        gauss = bank.normal(z.shape) if bank is not None else rng.standard_normal(z.shape, dtype=np.float32)
+        z += std * gauss
         z *= np.float32(1.0 + bias.scale)
         z += np.float32(bias.offset_m)
         # Dark surfaces (low IR return): judged from the rendered colour's luminance.
@@ -157,7 +192,8 @@ def kinect_depth(
             coarse = rng.random(((h + 15) // 16, (w + 15) // 16), dtype=np.float32)
             blob = np.repeat(np.repeat(coarse, 16, axis=0), 16, axis=1)[:h, :w]
             drop_p = np.where(shiny_mask, np.maximum(drop_p, cfg.shiny_dropout * 2.0 * blob), drop_p)
-        drop |= (rng.random(z.shape, dtype=np.float32) < drop_p).reshape(-1)
+        uni = bank.uniform(z.shape) if bank is not None else rng.random(z.shape, dtype=np.float32)
+        drop |= (uni < drop_p).reshape(-1)
         z.reshape(-1)[drop] = 0.0
     valid = (z >= min_depth_m) & (z <= max_depth_m)
     out = np.zeros(z.shape, np.uint16)

@@ -46,7 +46,7 @@ from common.clock import Clock  # noqa: E402
 from common.geometry import matrix_to_pose  # noqa: E402
 from common.service import Service, build_arg_parser, run_service  # noqa: E402
 from services.sim.body import BodyTrackerSim  # noqa: E402
-from services.sim.camera import CameraRenderer, DepthBias, intrinsics_from_fovy, kinect_depth  # noqa: E402
+from services.sim.camera import CameraRenderer, DepthBias, NoiseBank, intrinsics_from_fovy, kinect_depth  # noqa: E402
 from services.sim.config import SimConfig  # noqa: E402
 from services.sim.scenario import list_scenarios, load_scenario  # noqa: E402
 from services.sim.world import World  # noqa: E402
@@ -206,6 +206,8 @@ class SimService(Service):
     def _start_episode(self) -> None:
         cfg = self.cfg
         seed = cfg.seed + self.episode_index
+        # the last frame of the previous episode must not meet this episode's noise and pose
+        self.render.wait_idle()
         if self.world is not None:
             self.time_offset_ns = self.sim_ns() + int(self.world.control_dt * NS)
         self.world = World(
@@ -216,6 +218,7 @@ class SimService(Service):
         rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
         self.noise_rng = np.random.default_rng(rng.integers(1 << 62))
         self.depth_bias = DepthBias.sample(cfg.depth_noise, rng)
+        self.noise_bank = NoiseBank(np.random.default_rng(rng.integers(1 << 62)), self.height, self.width)
         self.tracker = BodyTrackerSim(cfg.body, np.random.default_rng(rng.integers(1 << 62)))
         self.camera_pose = self.world.camera_pose()
         self.camera_pose_msg = matrix_to_pose(self.camera_pose)
@@ -351,7 +354,8 @@ class SimService(Service):
         fr = renderer.render_scene(job["scene"], job["stamp_ns"], self.camera_pose, segmentation=self.cfg.truth)
         depth = kinect_depth(fr.depth_m, fr.color, self.cfg.depth_noise, self.depth_bias, self.noise_rng,
                              invalid_mask=fr.dark, shiny_mask=fr.shiny,
-                             min_depth_m=self.cfg.camera.min_depth_m, max_depth_m=self.cfg.camera.max_depth_m)
+                             min_depth_m=self.cfg.camera.min_depth_m, max_depth_m=self.cfg.camera.max_depth_m,
+                             bank=self.noise_bank)
         header = m.Header(stamp_ns=job["stamp_ns"], seq=job["seq"], frame_id="camera")
         self.pub_rgbd.put(m.RgbdFrame(
             header=header,

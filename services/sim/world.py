@@ -8,9 +8,10 @@ tests, benches and dataset tools use it directly.
 
 Layout (all in the robot ``base`` frame, which is MuJoCo's world frame):
 - the robot base stands on the table top, which is the plane z = 0 (`TABLE_TOP_Z`); the table
-  spans x in [-0.30, 1.00], y in [-0.70, 0.70]; the floor is 0.75 m below;
-- the giver stands across the table (+x) and presents objects in the handover zone, about
-  0.5-0.7 m in front of the robot and 0.3-0.5 m above the table;
+  spans x in [-0.35, 0.80], y in [-0.70, 0.70]; the floor is 0.75 m below;
+- the giver stands at the table's far edge (+x) and presents objects in the handover zone,
+  about 0.5-0.7 m in front of the robot and 0.3-0.5 m above the table; at rest the giver's hand
+  hangs beside the table edge (`GIVER_DEFAULTS`), so what it holds clears the table;
 - the camera (the paper's Azure Kinect) stands beside the robot on the -y side, about 0.9 m
   from the handover zone, looking at it (config: camera.position / camera.look_at);
 - clutter scenarios put a bin on the table at `BIN_CENTER`, beside the handover zone on the
@@ -49,12 +50,15 @@ from services.sim.robot import PANDA_XML, SimRobot  # noqa: E402
 from services.sim.scenario import Scenario  # noqa: E402
 
 TABLE_TOP_Z = 0.0
-TABLE_X = (-0.30, 1.00)
+TABLE_X = (-0.35, 0.80)
 TABLE_Y = (-0.70, 0.70)
 FLOOR_Z = -0.75
 BIN_CENTER = (0.50, 0.42)
 BIN_SIZE = (0.32, 0.26, 0.12)  # outer x, y, height
 CAMERA_NAME = "kinect"
+# GiverParams the world sets unless a scenario's [giver] table says otherwise: the rest pose
+# 0.45 m behind the handover pose puts the hanging hand 0.2 m beyond the table edge.
+GIVER_DEFAULTS = {"rest_back_m": 0.45}
 LABEL_BG, LABEL_HAND, LABEL_OBJECT, LABEL_ROBOT = 0, 1, 2, 3
 FLAG_DARK, FLAG_SHINY = 1, 2
 
@@ -107,29 +111,30 @@ class World:
         spec = self._build_spec()
         wb = spec.worldbody
 
-        # The giver.
+        # The giver (a bare open hand wandering the handover zone when there is no object).
         self.hand_params = human_mod.HandParams.sample(np.random.default_rng(s_hand))
-        self.grip = self._choose_grip(np.random.default_rng(s_hand))
-        self.human = human_mod.add_human(spec, wb, self.hand_params, self.grip)
-        self.script = human_mod.GiverScript(self._giver_params(), np.random.default_rng(s_script))
+        self.grip = self._choose_grip(np.random.default_rng(s_hand.spawn(1)[0]))
+        self.human = human_mod.add_human(spec, wb, self.hand_params, self.grip, obj=self.object_spec)
+        script_seed = int(np.random.default_rng(s_script).integers(1 << 31))
+        self.script = self._make_script(script_seed)
 
-        # The handed object, welded to the palm.
+        # The handed object, welded to the palm at the grip's pose (released by the judge).
         self.object_handle = None
         self.grip_pose = np.eye(4)
         if self.object_spec is not None:
             self.object_handle = objects_mod.add_object(spec, wb, self.object_spec, name="object",
                                                         rng=np.random.default_rng(s_obj))
-            self.grip_pose = np.asarray(human_mod.object_grip_pose(self.grip, self.object_spec), float)
+            self.grip_pose = np.asarray(human_mod.object_grip_pose(self.grip, self.object_spec, self.hand_params), float)
             weld = spec.add_equality()
             weld.type = mujoco.mjtEq.mjEQ_WELD
             weld.objtype = mujoco.mjtObj.mjOBJ_BODY
             weld.name = "giver_grip"
-            weld.name1 = "human_palm"
-            weld.name2 = self._object_body_name()
+            weld.name1 = self.human.palm_body
+            weld.name2 = self.object_handle.root_body
             data = np.zeros(len(weld.data))
-            data[3:6] = self.grip_pose[:3, 3]
+            data[3:6] = self.grip_pose[:3, 3]  # relpose: the object's root body in the palm frame
             data[6:10] = mat_to_quat(self.grip_pose[:3, :3])
-            data[10] = 1.0
+            data[10] = 1.0  # torquescale
             weld.data = data
             weld.solref = [0.01, 1.0]
 
@@ -154,7 +159,6 @@ class World:
         self.events: list[JudgeEvent] = []
         self.last_contacts: ContactSummary | None = None
         self.released = False
-        self._robot_moved = False
 
     # --- building ----------------------------------------------------------------------------
     def _resolve_object(self, name: str | None, mass: float):
@@ -165,18 +169,29 @@ class World:
         return objects_mod.get_object(name)
 
     def _choose_grip(self, rng: np.random.Generator) -> str:
-        if self.scenario.grip != "auto":
-            if self.scenario.grip not in objects_mod.GRIPS:
-                raise ConfigError(f"scenario {self.scenario.name}: grip {self.scenario.grip!r} is not one of "
-                                  f"{objects_mod.GRIPS} (or auto)")
-            return self.scenario.grip
         if self.object_spec is None:
-            return "side"
+            return human_mod.BARE_GRIP
+        if self.scenario.grip != "auto":
+            if self.scenario.grip not in human_mod.GRIPS:
+                raise ConfigError(f"scenario {self.scenario.name}: grip {self.scenario.grip!r} is not one of "
+                                  f"{human_mod.GRIPS} (or auto)")
+            return self.scenario.grip
         grips = self.object_spec.grips or ("side",)
         return str(grips[int(rng.integers(len(grips)))])
 
-    def _giver_params(self):
-        return human_mod.GiverParams.from_scenario(self.scenario, self.object_spec)
+    def _make_script(self, seed: int):
+        """The giver's scripted motion from the scenario (its [giver] table passes through)."""
+        sc = self.scenario
+        extra = dict(GIVER_DEFAULTS if self.object_spec is not None else {}, **sc.giver)
+        try:
+            if self.object_spec is None:
+                return human_mod.BareHandScript(human_mod.BareHandParams(seed=seed, **extra))
+            return human_mod.GiverScript(human_mod.GiverParams(
+                grip=self.grip, hand_angle_deg=sc.hand_angle_deg,
+                rotate_on_robot_motion_deg=sc.rotate_deg or None, pull_back_and_reoffer=sc.pullback,
+                seed=seed, **extra))
+        except TypeError as exc:
+            raise ConfigError(f"scenario {sc.name}: bad [giver] parameter ({exc})") from None
 
     def _build_spec(self) -> mujoco.MjSpec:
         spec = mujoco.MjSpec()
@@ -292,7 +307,12 @@ class World:
             for gname in h.shiny_geoms:
                 flags[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, gname)] |= FLAG_SHINY
         self.flags_of_geom = flags
-        self.palm_mocap = m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "human_palm")]
+        self.palm_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, self.human.palm_body)
+        self.palm_mocap = m.body_mocapid[self.palm_body]
+        # Kinect body-tracker joints from human.py's sites (its thumb_tip is the tracker's THUMB).
+        self._keypoint_sites = [
+            ("thumb" if key == "thumb_tip" else key, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site))
+            for key, site in self.human.sites.items()]
         self.weld_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "giver_grip")
         self.cam_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
         self.obj_qadr = -1
@@ -330,21 +350,26 @@ class World:
         return d.site_xpos[self.robot.tcp_site].copy()
 
     def _drop_clutter(self) -> None:
+        """Lay the clutter flat in the bin, one above the other, and let it settle."""
         m, d = self.model, self.data
         bx, by = BIN_CENTER
         sx, sy, _ = BIN_SIZE
-        for i, h in enumerate(self.clutter_handles):
+        z = TABLE_TOP_Z + 0.008
+        for h in self.clutter_handles:
             b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, h.root_body)
             jnt = m.body_jntadr[b]
             if jnt < 0:
                 continue
+            ex, ey, ez = h.spec.extents
+            yaw = self.rng_misc.uniform(-0.4, 0.4) + (np.pi / 2 if ey > ex and sy < sx else 0.0)
+            ex, ey = (ey, ex) if abs(yaw) > 0.8 else (ex, ey)
+            mx, my = max(0.0, (sx - 0.02 - ex) / 2), max(0.0, (sy - 0.02 - ey) / 2)
             a = m.jnt_qposadr[jnt]
-            d.qpos[a:a + 3] = [bx + self.rng_misc.uniform(-0.3, 0.3) * sx, by + self.rng_misc.uniform(-0.3, 0.3) * sy,
-                               TABLE_TOP_Z + 0.05 + 0.06 * i]
-            q = self.rng_misc.normal(size=4)
-            d.qpos[a + 3:a + 7] = q / np.linalg.norm(q)
+            d.qpos[a:a + 3] = [bx + self.rng_misc.uniform(-mx, mx), by + self.rng_misc.uniform(-my, my), z + ez / 2]
+            d.qpos[a + 3:a + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+            z += ez + 0.01
         # Let the clutter settle before the episode starts; the robot and the giver wait.
-        mujoco.mj_step(m, d, nstep=int(0.6 / self.timestep))
+        mujoco.mj_step(m, d, nstep=int(0.8 / self.timestep))
         d.time = 0.0
         d.qvel[:] = 0.0
 
@@ -365,27 +390,35 @@ class World:
     def tick(self) -> None:
         m, d = self.model, self.data
         t = float(d.time)
-        if not self._robot_moved and self.robot.moving():
-            self._robot_moved = True
-        if self.released:
-            self.script.on_release(t)
-        self._set_palm(self.script.palm_pose(t + self.control_dt, self._robot_moved))
+        self._set_palm(self.script.palm_pose(t + self.control_dt, self.robot.moving()))
         self.robot.update(t, self.control_dt)
         mujoco.mj_step(m, d, nstep=self.substeps)
         c = self.contacts()
         self.last_contacts = c
-        evs = self.judge.update(float(d.time), c, presented=self.script.presented(float(d.time)),
+        evs = self.judge.update(float(d.time), c, presented=self.presented,
                                 human_holds=not self.released, attempts=self.robot.gripper_closings)
         if self.judge.release_due and not self.released:
             self.release()
         self.events.extend(evs)
 
+    @property
+    def presented(self) -> bool:
+        """The giver holds the object out in the handover pose (a bare hand: from the start)."""
+        if self.object_spec is None:
+            return True
+        return self.script.presented_at is not None
+
+    @property
+    def giver_state(self) -> str:
+        return self.script.state_at(self.time)
+
     def release(self) -> None:
-        """The giver lets go: the weld holding the object switches off."""
+        """The giver lets go: the weld holding the object switches off, the hand opens and withdraws."""
         self.released = True
         if self.weld_id >= 0:
             self.data.eq_active[self.weld_id] = 0
-        self.script.on_release(float(self.data.time))
+        if hasattr(self.script, "release"):
+            self.script.release(float(self.data.time))
 
     @property
     def done(self) -> bool:
@@ -431,9 +464,8 @@ class World:
 
     def palm_pose(self) -> np.ndarray:
         T = np.eye(4)
-        b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "human_palm")
-        T[:3, :3] = self.data.xmat[b].reshape(3, 3)
-        T[:3, 3] = self.data.xpos[b]
+        T[:3, :3] = self.data.xmat[self.palm_body].reshape(3, 3)
+        T[:3, 3] = self.data.xpos[self.palm_body]
         return T
 
     def object_pose(self) -> np.ndarray | None:
@@ -449,4 +481,4 @@ class World:
 
     def keypoints(self) -> dict[str, np.ndarray]:
         """Ground-truth wrist, palm, hand tip and thumb positions in base (body tracker input)."""
-        return human_mod.keypoints(self.model, self.data, self.human)
+        return {name: self.data.site_xpos[sid].copy() for name, sid in self._keypoint_sites}
