@@ -16,9 +16,10 @@ def netns_certs(tmp_path_factory):
     return make_certs(tmp_path_factory.mktemp("certs") / "out")
 
 
-@pytest.fixture
-def cluster(tmp_path, netns_certs):
-    """Three namespaces with their routers up; torn down after the test whatever happens."""
-    with Cluster(tmp_path, netns_certs) as c:
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory, netns_certs):
+    """Three namespaces with their routers up, shared by a module's tests (each uses its own
+    cell); torn down after the module whatever happens."""
+    with Cluster(tmp_path_factory.mktemp("netns"), netns_certs) as c:
         c.start_routers()
         yield c

@@ -10,13 +10,26 @@ the recorder identity) on the realtime machine writes what happened to a JSON-li
 from __future__ import annotations
 
 import json
+import os
 import re
 import time
+
+import pytest
 
 from tests.distributed.netns import Cluster
 
 SERVICES = {"perception": "camera", "grasping": "camera", "planner": "planning", "control": "realtime"}
 ENV = {"MUJOCO_GL": "egl", "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+# Seven processes of three machines share this host's cores: the sim runs slower than real time
+# (its deadlines are in sim time) so that a small or busy CI machine still keeps up with it.
+RTF = os.environ.get("HANDOVER_NETNS_RTF", "0.25")
+
+# Each pipeline test is a whole simulated episode with seven processes and three routers on one
+# host (minutes on a small CPU, and as sensitive to CPU starvation as the single-machine demo):
+# opt-in, so the default test run stays within its budget.
+pipeline_opt_in = pytest.mark.skipif(
+    os.environ.get("HANDOVER_NETNS_PIPELINE") != "1",
+    reason="whole-pipeline tests across namespaces are opt-in: set HANDOVER_NETNS_PIPELINE=1")
 
 
 class Pipeline:
@@ -55,7 +68,7 @@ class Pipeline:
         self.sim = self.c.python("realtime", ["-m", "services.sim.service", "--zenoh-config",
                                               str(self.c.config("realtime", "sim")), "--cell", self.cell,
                                               "--scenario", scenario, "--seed", str(seed), "--episodes", "1",
-                                              *extra], "sim", ENV)
+                                              "--rtf", RTF, *extra], "sim", ENV)
         return self.sim
 
     def wait_live(self, names: set[str], timeout: float) -> bool:

@@ -50,8 +50,8 @@ def test_planning_realtime_link_down_for_2s_stops_then_recovers(cluster):
     """Planner-side traffic to the realtime machine stops while the link is down, then resumes."""
     import time
 
-    sub, out = _sub(cluster, "realtime", "control", "handover/cellx/planner/command", 9.0, "sub-realtime")
-    pub = _pub(cluster, "planning", "planner", ["handover/cellx/planner/command"], 50, 7.0, "pub-planning")
+    sub, out = _sub(cluster, "realtime", "control", "handover/celly/planner/command", 9.0, "sub-link")
+    pub = _pub(cluster, "planning", "planner", ["handover/celly/planner/command"], 50, 7.0, "pub-link")
     assert pub.wait_log("probe: ready"), pub.log()
     time.sleep(2.0)
     t_down = time.time()
@@ -91,18 +91,18 @@ def test_recorder_killed_mid_run_leaves_a_readable_file(cluster):
 
     mcap = cluster.workdir / "run.mcap"
     rec = cluster.python("planning", ["-m", "common.cli", "record", "--zenoh-config",
-                                      str(cluster.config("planning", "recorder")), "--cell", "cellx",
+                                      str(cluster.config("planning", "recorder")), "--cell", "cellz",
                                       "-o", str(mcap)], "recorder")
     assert rec.wait_log("recording"), rec.log()
     pub = cluster.python("realtime", ["-m", "tests.distributed.clockpub", "--zenoh-config",
-                                      str(cluster.config("realtime", "sim")), "--cell", "cellx",
+                                      str(cluster.config("realtime", "sim")), "--cell", "cellz",
                                       "--rate", "200", "--seconds", "8"], "clockpub")
     assert pub.wait_log("clockpub: ready"), pub.log()
     time.sleep(3.0)
     rec.proc.kill()
     rec.proc.wait()
     ins = inspect(mcap)
-    clock = ins.channels.get("handover/cellx/clock")
+    clock = ins.channels.get("handover/cellz/clock")
     print(json.dumps({"figure": "recorder SIGKILL mid-run", "clock_messages_readable": clock.count if clock else 0,
                       "truncated": ins.truncated}))
     assert clock is not None and clock.count > 100, (ins, rec.log())

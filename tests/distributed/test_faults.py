@@ -19,15 +19,12 @@ import time
 import pytest
 
 from common.keys import TOPICS
-from tests.distributed.pipeline import SERVICES, Pipeline, wait
+from tests.distributed.pipeline import SERVICES, Pipeline, pipeline_opt_in, wait
 
 pytestmark = [
     pytest.mark.netns,
     pytest.mark.slow,
-    # Each test is one whole simulated episode across three namespaces (minutes on a small CPU):
-    # opt-in, so the default test run stays within its budget.
-    pytest.mark.skipif(os.environ.get("HANDOVER_NETNS_FAULTS") != "1",
-                       reason="pipeline fault tests across namespaces are opt-in: set HANDOVER_NETNS_FAULTS=1"),
+    pipeline_opt_in,
 ]
 
 SCENARIO = "systematic_banana_flat"

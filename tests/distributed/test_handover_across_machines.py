@@ -11,9 +11,9 @@ import os
 
 import pytest
 
-from tests.distributed.pipeline import Pipeline
+from tests.distributed.pipeline import Pipeline, pipeline_opt_in
 
-pytestmark = [pytest.mark.netns, pytest.mark.slow]
+pytestmark = [pytest.mark.netns, pytest.mark.slow, pipeline_opt_in]
 
 SCENARIO = "systematic_banana_flat"
 EPISODE_TIMEOUT_S = float(os.environ.get("HANDOVER_NETNS_TIMEOUT", "600"))
