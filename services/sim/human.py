@@ -216,6 +216,8 @@ def _closure(grip: str, obj: ObjectSpec | None, scale: float) -> float:
     if grip == "pinch_top":
         thin = (np.abs(R) @ np.asarray(obj.extents))[0]
         return _solve_closure(_pinch_gap, thin / scale)
+    if depth < 0.02 * scale:
+        return 1.0          # a sheet or a thin handle: a closed fist around it
     # Side and end grips: the fingertips reach round to the far face of the object.
     return _solve_closure(lambda c: _wrap_reach(grip, c), 0.85 * depth / scale)
 
@@ -241,6 +243,8 @@ def object_grip_pose(grip: str, obj: ObjectSpec, params: HandParams) -> np.ndarr
         pip = _finger_points("middle", pose.fingers["middle"])[1] * s
         x_face = pip[0] - _FINGERS["middle"][2][1] * s
         x = x_face - ext_palm[0] / 2
+        if grip == "end" and ext_palm[0] > 0.1 * s and depth < 0.02 * s:
+            x = 0.06 * s    # a wide sheet: centred on the fist rather than along the forearm
         if grip == "side":
             p = np.array([x, 0.0, depth / 2 + 0.001])
         else:

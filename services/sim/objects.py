@@ -335,7 +335,8 @@ def _build_medicine_box(s):
 def _build_mug(s):
     R, h, t = 0.041, 0.095, 0.004
     s.cyl("base", R - 0.001, 0.003, (0, 0, 0.003))
-    s.ring("wall", 16, R - t / 2, R - t / 2, 0.0, h, t)
+    # The wall starts inside the base so only the base touches a table (4 contacts, not 68).
+    s.ring("wall", 16, R - t / 2, R - t / 2, 0.003, h, t)
     # The handle: a C of three capsules on +x, open towards the wall.
     x0, x1, r = R - 0.003, R + 0.030, 0.0055
     top, bot = h - 0.018, 0.022
@@ -479,7 +480,8 @@ def _build_mayo_bottle(s):
     # A toy squeeze bottle: stadium cross-section 68 x 38 mm, 10 cm tall, with its cap.
     s.box("body", (0.015, 0.019, 0.05), (0, 0, 0.05))
     for side, x in (("left", -0.015), ("right", 0.015)):
-        s.cyl(f"body_{side}", 0.019, 0.05, (x, 0, 0.05))
+        # 1 mm short of the bottom: the box alone stands on the table (fewer contacts).
+        s.cyl(f"body_{side}", 0.019, 0.0495, (x, 0, 0.0505))
     s.cyl("cap", 0.016, 0.015, (0, 0, 0.115), rgba=(0.15, 0.35, 0.75, 1))
 
 
@@ -704,7 +706,7 @@ def mesh_object_spec(path: str | Path, mass: float) -> ObjectSpec:
     closing = Y if ext[1] <= ext[0] else X
     return ObjectSpec(name=Path(path).stem, group="user", mass=float(mass), extents=tuple(float(e) for e in ext),
                       dark=False, shiny=False, deformable=False, modelled_as="user mesh, convex hull",
-                      rgba=(0.6, 0.6, 0.65, 1), grips=("side", "palm_up", "pinch_top", "end"),
+                      rgba=(0.6, 0.6, 0.65, 1), grips=("palm_up",),
                       oracle_grasp=_g((0, 0, ext[2] / 2 - 0.01), DOWN, closing), shape="mesh",
                       mesh_path=str(Path(path).resolve()))
 
