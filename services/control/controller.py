@@ -217,7 +217,14 @@ class Controller:
                 self._ref = _Follow(chain, t0)
         elif mode == "grasp_line":
             key = cmd.grasp_id if cmd.grasp_id is not None else (cmd.target.position, cmd.target.quaternion)
-            finished = key == self._grasp_key and self.mode == "grasp_line" and self.phase in ("done", "failed")
+            same = key == self._grasp_key and self.mode == "grasp_line"
+            finished = same and self.phase in ("done", "failed")
+            if same and resumed and self.phase in ("closing", "retreating"):
+                # Resumed after a stop with the fingers closing or closed: never approach (and
+                # push into the hand) again; finish closing, or retreat from where the arm is.
+                if self.phase == "retreating":
+                    self._resume_retreat(cmd)
+                return
             if (changed or key != self._grasp_key) and not finished:
                 self._grasp_key = key
                 t0, sp = self._snapshot
@@ -234,6 +241,19 @@ class Controller:
                 self._gripper_action = "open"
                 self._set_mode("grasp_line", "moving")
                 self._ref = _Follow(plan.approach, t0)
+
+    def _resume_retreat(self, cmd: m.MotionCommand) -> None:
+        t0, sp = self._snapshot
+        here = self.kin.fk(sp.q, "hand")
+        plan = plan_grasp_line(self.kin, self.interp.lim, sp, here, pose_to_matrix(cmd.retreat), self.cfg.grasp)
+        if not plan.ok:
+            self._grasp = plan
+            self._set_mode("grasp_line", "failed")
+            self._ref = _Brake(plan.error)
+            return
+        self._grasp = GraspPlan(self._grasp.approach if self._grasp else None, plan.retreat,
+                                self._grasp.approach_q if self._grasp else None, plan.retreat_q)
+        self._ref = _Follow(plan.retreat, t0)
 
     def _set_mode(self, mode: str, phase: str) -> None:
         if (mode, phase) != (self.mode, self.phase):

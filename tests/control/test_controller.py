@@ -184,3 +184,40 @@ def test_unreachable_grasp_line_is_refused_before_moving():
                                                         retreat=matrix_to_pose(T), grasp_id=1)))
     assert c.phase == "failed" and "unreachable" in arm.run.status[-1]["reason"]
     assert np.allclose(arm.q, PANDA.q_home)
+
+
+def test_grasp_line_resumed_during_retreat_does_not_approach_again():
+    c = fresh()
+    arm = Arm(c)
+    T_start = c.kin.fk(PANDA.q_home, "hand")
+    T_grasp = T_start.copy()
+    T_grasp[:3, 3] += T_start[:3, 2] * 0.12
+
+    def commander(a, now):
+        if a.i % 25:
+            return None
+        return command("grasp_line", now, target=matrix_to_pose(T_grasp), retreat=matrix_to_pose(T_start), grasp_id=3)
+
+    def dist_to_grasp():
+        return float(np.linalg.norm(c.kin.fk(arm.q, "hand")[:3, 3] - T_grasp[:3, 3]))
+
+    for _ in range(int(6.0 / DT)):  # until halfway back
+        arm.tick(commander)
+        if any(g.action == "grasp" for g in c.take_gripper_requests()):
+            arm.width = 0.03
+        if c.phase == "retreating" and dist_to_grasp() > 0.04:
+            break
+    assert c.phase == "retreating"
+    arm.run_for(1.0)  # the planner goes quiet: watchdog stop mid-retreat
+    assert c.safety.stop is not None and c.safety.stop.code == "command_timeout"
+    d_stop = dist_to_grasp()
+    dists = []
+    for _ in range(int(5.0 / DT)):
+        arm.tick(commander)
+        dists.append(dist_to_grasp())
+        if c.phase == "done":
+            break
+    assert c.phase == "done", c.status_fields()
+    assert min(dists) >= d_stop - 1e-3  # it only went on backing away
+    assert np.linalg.norm(c.kin.fk(arm.q, "hand")[:3, 3] - T_start[:3, 3]) < 0.003
+    _stream_ok(arm)
