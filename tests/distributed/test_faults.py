@@ -52,6 +52,17 @@ def _no_limit_violated(pl: Pipeline) -> None:
     assert all(x["ok"] for x in pl.lines("state")), "the arm left its position or velocity limits"
 
 
+def _speed_before(pl: Pipeline, s0: int, window_ns: int = 100_000_000) -> float:
+    """Fastest joint speed in the last 100 ms (sim) before the fault: was the arm moving at all?"""
+    return max((x["dq"] for x in pl.lines("state") if s0 - window_ns <= x["s"] <= s0), default=0.0)
+
+
+def _wait_moving(pl: Pipeline, since: float, speed: float = 0.05, timeout: float = 60.0) -> None:
+    """Mid-approach means the arm moves: wait (bounded) for a joint faster than `speed`."""
+    wait(lambda: any(x["dq"] > speed and x["t"] >= since for x in pl.lines("state")), timeout,
+         give_up=lambda: pl.episode_end() is not None)
+
+
 def _wait_sim_past(pl: Pipeline, s: int) -> None:
     assert wait(lambda: any(x["s"] >= s for x in pl.lines("state")), 120), "sim time stopped:\n" + pl.logs()
 
@@ -61,7 +72,9 @@ def test_sigkill_mid_approach_arm_rests_then_handover_completes(cluster, victim)
     pl = Pipeline(cluster, f"nk{os.getpid()}{victim[:3]}", watch_on="realtime")
     pl.start_all()
     pl.start_sim(SCENARIO, 0)
-    assert pl.wait_state("approach", TIMEOUT_S), "never approached:\n" + pl.logs()
+    approach = pl.wait_state("approach", TIMEOUT_S)
+    assert approach, "never approached:\n" + pl.logs()
+    _wait_moving(pl, approach["t"])
     t_kill = time.time()
     pl.procs[victim].proc.kill()
     pl.procs[victim].proc.wait()
@@ -71,7 +84,8 @@ def test_sigkill_mid_approach_arm_rests_then_handover_completes(cluster, victim)
     rest_s = _at_rest_after(pl, s0, s1)
     pl.start(victim)
     end = pl.wait_end(TIMEOUT_S)
-    print(json.dumps({"figure": f"SIGKILL {victim} mid-approach", "at_rest_after_s": round(rest_s, 3),
+    print(json.dumps({"figure": f"SIGKILL {victim} mid-approach", "speed_at_kill": round(_speed_before(pl, s0), 4),
+                      "at_rest_after_s": round(rest_s, 3),
                       "handover_after_restart": bool(end and end["success"]),
                       "time_to_handover_s": end and end["time_s"]}))
     _no_limit_violated(pl)
@@ -83,7 +97,9 @@ def test_planning_realtime_link_down_2s_mid_approach_stops_then_recovers(cluster
     pl = Pipeline(cluster, f"nl{os.getpid()}", watch_on="realtime")
     pl.start_all()
     pl.start_sim(SCENARIO, 0)
-    assert pl.wait_state("approach", TIMEOUT_S), "never approached:\n" + pl.logs()
+    approach = pl.wait_state("approach", TIMEOUT_S)
+    assert approach, "never approached:\n" + pl.logs()
+    _wait_moving(pl, approach["t"])
     t_down = time.time()
     cluster.link("planning", "realtime", up=False)
     time.sleep(2.0)
@@ -94,7 +110,7 @@ def test_planning_realtime_link_down_2s_mid_approach_stops_then_recovers(cluster
     stopped = [x for x in pl.lines("control") if x["s"] >= s0 and x["state"] in ("stopping", "stopped")]
     end = pl.wait_end(TIMEOUT_S)
     print(json.dumps({"figure": "planning-realtime link down 2 s mid-approach",
-                      "at_rest_after_s": round(rest_s, 3), "sim_s_observed_down": round((s1 - s0) * 1e-9, 3),
+                      "speed_at_cut": round(_speed_before(pl, s0), 4), "at_rest_after_s": round(rest_s, 3), "sim_s_observed_down": round((s1 - s0) * 1e-9, 3),
                       "handover_after_recovery": bool(end and end["success"])}))
     _no_limit_violated(pl)
     assert stopped, "control never reported stopping while the planner was cut off"
