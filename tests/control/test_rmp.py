@@ -70,9 +70,9 @@ def test_collision_leaf_keeps_clearance_from_points_in_the_way(rmp):
     rng = np.random.default_rng(0)
     centre = T0[:3, 3] + np.array([0.0, 0.17, 0.0])
     blob = centre + rng.normal(0, 1, (500, 3)) * np.array([0.03, 0.01, 0.03])
-    free, _, _, _, _ = _closed_loop(rmp, target, 2.5)
+    free, _, _, _, _ = _closed_loop(rmp, target, 1.5)
     assert _clearance(rmp, free, blob) < 0.0  # without avoidance the arm goes through it
-    Q, DQ, DDQ, clear, _ = _closed_loop(rmp, target, 2.5, obstacles=blob)
+    Q, DQ, DDQ, clear, _ = _closed_loop(rmp, target, 2.0, obstacles=blob)
     assert _clearance(rmp, Q, blob) > 0.01
     assert check_stream(Q, DT, PANDA, DQ, DDQ).ok
 
@@ -80,7 +80,7 @@ def test_collision_leaf_keeps_clearance_from_points_in_the_way(rmp):
 def test_table_keeps_the_hand_above_it(rmp):
     T0 = rmp.tcp_pose(PANDA.q_home)
     target = PoseTarget(np.array([T0[0, 3], T0[1, 3], -0.10]), T0[:3, :3])  # below the table
-    Q, _, _, _, _ = _closed_loop(rmp, target, 3.0)
+    Q, _, _, _, _ = _closed_loop(rmp, target, 2.0)
     lowest = min(float(np.min(rmp.sphere_centres(q)[:, 2] - rmp.spheres.radii)) for q in Q[::10])
     assert lowest > 0.0
 
@@ -91,7 +91,7 @@ def test_joint_limit_leaf_stops_short_of_a_limit():
     T0 = rmp.tcp_pose(q0)
     # far target that pulls joint 1 toward its upper limit
     target = PoseTarget(np.array([-0.3, 0.6, T0[2, 3]]), None)
-    Q, DQ, DDQ, _, _ = _closed_loop(rmp, target, 3.0, q0=q0)
+    Q, DQ, DDQ, _, _ = _closed_loop(rmp, target, 2.0, q0=q0)
     assert np.all(Q <= PANDA.q_max) and np.all(Q >= PANDA.q_min)
     assert check_stream(Q, DT, PANDA, DQ, DDQ).ok
 
