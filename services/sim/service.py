@@ -43,17 +43,22 @@ import numpy as np  # noqa: E402
 from common import messages as m  # noqa: E402
 from common.bus import Bus  # noqa: E402
 from common.clock import Clock  # noqa: E402
-from common.geometry import matrix_to_pose  # noqa: E402
 from common.service import Service, build_arg_parser, run_service  # noqa: E402
 from services.sim.body import BodyTrackerSim  # noqa: E402
 from services.sim.camera import CameraRenderer, DepthBias, NoiseBank, intrinsics_from_fovy, kinect_depth  # noqa: E402
 from services.sim.config import SimConfig  # noqa: E402
 from services.sim.scenario import list_scenarios, load_scenario  # noqa: E402
-from services.sim.world import World  # noqa: E402
+from services.sim.world import World, mat_to_quat  # noqa: E402
 
 log = logging.getLogger("services.sim")
 NS = 1_000_000_000
 COMMAND_KEYS = ("robot/command", "robot/gripper")
+
+
+def matrix_to_pose(T: np.ndarray) -> m.Pose:
+    """(4, 4) -> Pose; common.geometry's batched conversion costs ~0.2 ms, this ~15 us (hot path)."""
+    return m.Pose(position=(float(T[0, 3]), float(T[1, 3]), float(T[2, 3])),
+                  quaternion=tuple(float(v) for v in mat_to_quat(T[:3, :3])))
 
 
 class WorldClock(Clock):

@@ -203,9 +203,14 @@ class World:
         # Islands at rest (clutter settled in the bin) sleep until something touches them:
         # a bin of four objects costs 180 us per step awake, 60 us asleep.
         spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
+        # Rendering cost on llvmpipe (CPU): an offscreen buffer of exactly the camera's size, and
+        # coarser tessellation of capsules and cylinders (12 slices: at most 3.4% of a radius off,
+        # 2 mm on the arm's links) take a 640x360 frame from ~25 to ~12 ms.
         w, h = self.camera_cfg.size
-        spec.visual.global_.offwidth = max(1280, w)
-        spec.visual.global_.offheight = max(720, h)
+        spec.visual.global_.offwidth = w
+        spec.visual.global_.offheight = h
+        spec.visual.quality.numslices = 12
+        spec.visual.quality.numstacks = 6
         spec.visual.quality.shadowsize = 0
         spec.visual.quality.offsamples = 0  # no multisampling: 3x cheaper on llvmpipe, and depth has none
         spec.visual.headlight.ambient = [0.25, 0.25, 0.25]
