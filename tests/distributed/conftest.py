@@ -23,3 +23,20 @@ def cluster(tmp_path_factory, netns_certs):
     with Cluster(tmp_path_factory.mktemp("netns"), netns_certs) as c:
         c.start_routers()
         yield c
+
+
+@pytest.fixture
+def pipeline(cluster):
+    """pipeline(cell) -> a Pipeline on the module's cluster, stopped after the test."""
+    from tests.distributed.pipeline import Pipeline
+
+    made = []
+
+    def make(cell: str, **kw) -> Pipeline:
+        p = Pipeline(cluster, cell, **kw)
+        made.append(p)
+        return p
+
+    yield make
+    for p in made:
+        p.close()

@@ -36,6 +36,7 @@ class Pipeline:
     def __init__(self, cluster: Cluster, cell: str, watch_on: str = "realtime"):
         self.c = cluster
         self.cell = cell
+        self.own: list = []  # every process this pipeline started, restarted ones included
         self.procs = {}
         self.starts = {}
         self.sim = None
@@ -45,6 +46,7 @@ class Pipeline:
         self.watcher = cluster.python(watch_on, ["-m", "tests.distributed.watch", "--zenoh-config",
                                                  str(cluster.config(watch_on, "recorder")), "--cell", cell,
                                                    "--out", str(self.watch_file)], "watch", ENV)
+        self.own.append(self.watcher)
         if not wait(lambda: self.lines("ready"), 30):
             raise RuntimeError(f"watcher did not start:\n{self.watcher.log()}")
 
@@ -56,6 +58,7 @@ class Pipeline:
                                     str(self.c.config(machine, name)), "--cell", self.cell, "--sim-time"],
                           f"{name}-{n}", ENV)
         self.procs[name] = p
+        self.own.append(p)
         return p
 
     def start_all(self, timeout: float = 180.0) -> None:
@@ -69,7 +72,13 @@ class Pipeline:
                                               str(self.c.config("realtime", "sim")), "--cell", self.cell,
                                               "--scenario", scenario, "--seed", str(seed), "--episodes", "1",
                                               "--rtf", RTF, *extra], "sim", ENV)
+        self.own.append(self.sim)
         return self.sim
+
+    def close(self) -> None:
+        """Stop what this pipeline started (the cluster and its routers stay up)."""
+        for p in reversed(self.own):
+            p.stop(timeout=5)
 
     def wait_live(self, names: set[str], timeout: float) -> bool:
         return bool(wait(lambda: any(names <= set(x["names"]) for x in self.lines("live")), timeout))

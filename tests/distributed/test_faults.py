@@ -68,8 +68,8 @@ def _wait_sim_past(pl: Pipeline, s: int) -> None:
 
 
 @pytest.mark.parametrize("victim", list(SERVICES))
-def test_sigkill_mid_approach_arm_rests_then_handover_completes(cluster, victim):
-    pl = Pipeline(cluster, f"nk{os.getpid()}{victim[:3]}", watch_on="realtime")
+def test_sigkill_mid_approach_arm_rests_then_handover_completes(cluster, pipeline, victim):
+    pl = pipeline(f"nk{os.getpid()}{victim[:3]}")
     pl.start_all()
     pl.start_sim(SCENARIO, 0)
     approach = pl.wait_state("approach", TIMEOUT_S)
@@ -93,8 +93,8 @@ def test_sigkill_mid_approach_arm_rests_then_handover_completes(cluster, victim)
     assert end is not None and end["success"], f"no handover after restarting {victim}: {end}\n" + pl.logs()
 
 
-def test_planning_realtime_link_down_2s_mid_approach_stops_then_recovers(cluster):
-    pl = Pipeline(cluster, f"nl{os.getpid()}", watch_on="realtime")
+def test_planning_realtime_link_down_2s_mid_approach_stops_then_recovers(cluster, pipeline):
+    pl = pipeline(f"nl{os.getpid()}")
     pl.start_all()
     pl.start_sim(SCENARIO, 0)
     approach = pl.wait_state("approach", TIMEOUT_S)
@@ -129,9 +129,9 @@ OWNER = {
 FLOOD = 10_000
 
 
-def test_malformed_flood_on_every_key_no_crash_no_motion_all_counted(cluster):
+def test_malformed_flood_on_every_key_no_crash_no_motion_all_counted(cluster, pipeline):
     assert set(OWNER) == set(TOPICS)
-    pl = Pipeline(cluster, f"nf{os.getpid()}", watch_on="realtime")
+    pl = pipeline(f"nf{os.getpid()}")
     pl.start_all()
     pl.start_sim(SCENARIO, 0)
     # flood while the arm waits at home, before anything is presented to it

@@ -11,7 +11,7 @@ import os
 
 import pytest
 
-from tests.distributed.pipeline import Pipeline, pipeline_opt_in
+from tests.distributed.pipeline import pipeline_opt_in
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow, pipeline_opt_in]
 
@@ -19,8 +19,8 @@ SCENARIO = "systematic_banana_flat"
 EPISODE_TIMEOUT_S = float(os.environ.get("HANDOVER_NETNS_TIMEOUT", "600"))
 
 
-def test_handover_succeeds_across_three_machines(cluster):
-    pl = Pipeline(cluster, f"nx{os.getpid()}")
+def test_handover_succeeds_across_three_machines(pipeline):
+    pl = pipeline(f"nx{os.getpid()}")
     pl.start_all()
     pl.start_sim(SCENARIO, 0)
     end = pl.wait_end(EPISODE_TIMEOUT_S)
