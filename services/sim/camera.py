@@ -8,8 +8,9 @@ Azure Kinect delivered, because the paper's perception failures came from exactl
 - random error growing with range and a per-episode systematic offset (Microsoft's spec:
   random std <= 17 mm, systematic < 11 mm + 0.1% of distance);
 - flying pixels at depth discontinuities (mixed foreground/background returns);
-- missing depth on dark surfaces (low IR return, judged from the rendered luminance, which also
-  catches dark sleeves) and on surfaces the object table marks dark or shiny;
+- missing depth on the surfaces the object table marks dark (low IR return) or shiny
+  (specular: lost in patches); a luminance rule (`dark_luminance`) can add every dark pixel,
+  off by default because visible darkness is not IR darkness (dark skin reflects IR well);
 - no returns outside the working range.
 
 Frames: MuJoCo cameras look along -z with y up; the optical frame of the bus (DESIGN.md) looks
@@ -179,11 +180,14 @@ def kinect_depth(
         z += std * gauss
         z *= np.float32(1.0 + bias.scale)
         z += np.float32(bias.offset_m)
-        # Dark surfaces (low IR return): judged from the rendered colour's luminance.
-        lum = (color[..., 0].astype(np.uint16) * 77 + color[..., 1].astype(np.uint16) * 150
-               + color[..., 2].astype(np.uint16) * 29) >> 8
+        # Dark surfaces (low IR return): the flagged ones, and optionally any pixel whose
+        # rendered luminance is low.
+        if cfg.dark_luminance > 0:
+            lum = (color[..., 0].astype(np.uint16) * 77 + color[..., 1].astype(np.uint16) * 150
+                   + color[..., 2].astype(np.uint16) * 29) >> 8
         drop_p = np.full(z.shape, cfg.random_dropout, np.float32)
-        drop_p[lum < int(cfg.dark_luminance * 255)] = cfg.dark_dropout
+        if cfg.dark_luminance > 0:
+            drop_p[lum < int(cfg.dark_luminance * 255)] = cfg.dark_dropout
         if invalid_mask is not None:
             drop_p[invalid_mask] = max(cfg.dark_dropout, cfg.random_dropout)
         if shiny_mask is not None and shiny_mask.any():
@@ -274,7 +278,12 @@ class CameraRenderer:
             depth = (n * f / (n + zbuf * (f - n))).astype(np.float32)
         labels = dark = shiny = None
         if segmentation or self.any_flagged:
-            geom_ids = self._segment(scene)
+            # Truth wants full-resolution labels; the dark/shiny masks alone make do with a
+            # half-resolution pass (a quarter of the pixels), upsampled: a pixel at most off.
+            half = not segmentation
+            geom_ids = self._segment(scene, half)
+            if half:
+                geom_ids = np.repeat(np.repeat(geom_ids, 2, axis=0), 2, axis=1)[:self.height, :self.width]
             known = geom_ids >= 0
             gid = np.where(known, geom_ids, 0)
             if segmentation:
@@ -284,17 +293,20 @@ class CameraRenderer:
                 dark, shiny = (fl & 1).astype(bool), (fl & 2).astype(bool)
         return RenderedFrame(stamp_ns, color, depth, labels, dark, shiny, camera_pose)
 
-    def _segment(self, scene: mujoco.MjvScene) -> np.ndarray:
-        """(H, W) int32 geom id per pixel (-1 where no geom: background, flex, skin)."""
+    def _segment(self, scene: mujoco.MjvScene, half: bool = False) -> np.ndarray:
+        """(H, W) int32 geom id per pixel (-1 where no geom); (ceil(H/2), ceil(W/2)) when half."""
         seg_flag, id_flag = mujoco.mjtRndFlag.mjRND_SEGMENT, mujoco.mjtRndFlag.mjRND_IDCOLOR
         old = scene.flags[seg_flag], scene.flags[id_flag]
         scene.flags[seg_flag] = scene.flags[id_flag] = 1
+        w, h = ((self.width + 1) // 2, (self.height + 1) // 2) if half else (self.width, self.height)
+        rect = mujoco.MjrRect(0, 0, w, h)
+        buf = self._rgb if not half else np.empty((h, w, 3), np.uint8)
         try:
-            mujoco.mjr_render(self._rect, scene, self._ctx)
-            mujoco.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
+            mujoco.mjr_render(rect, scene, self._ctx)
+            mujoco.mjr_readPixels(buf, None, rect, self._ctx)
         finally:
             scene.flags[seg_flag], scene.flags[id_flag] = old
-        img = self._rgb[::-1].astype(np.int32)
+        img = buf[::-1].astype(np.int32)
         segid = img[..., 0] + (img[..., 1] << 8) + (img[..., 2] << 16)
         n = scene.ngeom
         lut = np.full(n + 1, -1, np.int32)

@@ -53,8 +53,12 @@ class DepthNoiseConfig(_Sub):
     systematic_scale: float = Field(default=0.001, ge=0, le=0.001, description="range-proportional error bound")
     flying_pixel_prob: float = Field(default=0.5, ge=0, le=1, description="chance an edge pixel flies")
     edge_jump_m: float = Field(default=0.03, gt=0, description="depth step that makes an edge")
-    dark_luminance: float = Field(default=0.12, ge=0, le=1, description="pixels darker than this lose depth")
-    dark_dropout: float = Field(default=0.85, ge=0, le=1, description="loss rate on dark surfaces")
+    dark_luminance: float = Field(
+        default=0.0, ge=0, le=1,
+        description="0 = off; else pixels darker than this (rendered luminance) lose depth too. Off by default: "
+        "visible darkness is a poor proxy for IR albedo (it would blank dark skin, which time-of-flight sees well); "
+        "the object table's dark/shiny flags drive the losses")
+    dark_dropout: float = Field(default=0.85, ge=0, le=1, description="loss rate on surfaces flagged dark")
     shiny_dropout: float = Field(default=0.6, ge=0, le=1, description="loss rate on shiny surfaces")
     random_dropout: float = Field(default=0.002, ge=0, le=1, description="isolated missing pixels anywhere")
 

@@ -14,8 +14,9 @@ Layout (all in the robot ``base`` frame, which is MuJoCo's world frame):
   hangs beside the table edge (`GIVER_DEFAULTS`), so what it holds clears the table;
 - the camera (the paper's Azure Kinect) stands beside the robot on the -y side, about 0.9 m
   from the handover zone, looking at it (config: camera.position / camera.look_at);
-- clutter scenarios put a bin on the table at `BIN_CENTER`, beside the handover zone on the
-  camera's far side, filled with objects, so their points crowd the hand in the camera's view.
+- clutter scenarios put a bin on a stand at `BIN_CENTER` (floor at `BIN_FLOOR_Z`), beside the
+  handover zone on the camera's far side, filled with objects 10-20 cm from the presented hand,
+  so their points fall inside the perception's 20 cm crop around the palm.
 
 Physics: 1 ms steps (implicitfast integrator, elliptic friction cones: the pads must hold thin
 objects), control ticks of `control_dt` (2 ms) between which the giver's mocap pose, the weld
@@ -53,8 +54,9 @@ TABLE_TOP_Z = 0.0
 TABLE_X = (-0.35, 0.80)
 TABLE_Y = (-0.70, 0.70)
 FLOOR_Z = -0.75
-BIN_CENTER = (0.50, 0.42)
+BIN_CENTER = (0.55, 0.24)
 BIN_SIZE = (0.32, 0.26, 0.12)  # outer x, y, height
+BIN_FLOOR_Z = 0.22  # on a stand, so its contents sit 10-20 cm from the presented hand
 CAMERA_NAME = "kinect"
 # GiverParams the world sets unless a scenario's [giver] table says otherwise: the rest pose
 # 0.45 m behind the handover pose puts the hanging hand 0.2 m beyond the table edge.
@@ -246,7 +248,9 @@ class World:
         sx, sy, sz = BIN_SIZE
         t = 0.006
         color = [0.20, 0.35, 0.60, 1.0]
-        body = wb.add_body(name="bin", pos=[bx, by, TABLE_TOP_Z])
+        wb.add_geom(name="bin_stand", type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx / 2 - 0.03, sy / 2 - 0.03, BIN_FLOOR_Z / 2],
+                    pos=[bx, by, TABLE_TOP_Z + BIN_FLOOR_Z / 2], rgba=[0.55, 0.55, 0.58, 1.0])
+        body = wb.add_body(name="bin", pos=[bx, by, TABLE_TOP_Z + BIN_FLOOR_Z])
         body.add_geom(name="bin_floor", type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx / 2, sy / 2, t / 2],
                       pos=[0, 0, t / 2], rgba=color)
         for i, (px, py, hx, hy) in enumerate([
@@ -292,7 +296,7 @@ class World:
         self.geom_robot = self.body_is_robot[gb]
         self.geom_human = self.body_is_human[gb] & ~self.geom_robot
         self.geom_object = self.body_is_object[gb]
-        support = {"table", "floor", "bin_floor", "bin_wall0", "bin_wall1", "bin_wall2", "bin_wall3"}
+        support = {"table", "floor", "bin_stand", "bin_floor", "bin_wall0", "bin_wall1", "bin_wall2", "bin_wall3"}
         self.geom_support = np.array([m.geom(i).name in support for i in range(ngeom)])
         self.left_pad = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "panda/left_pad")
         self.right_pad = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "panda/right_pad")
@@ -359,7 +363,7 @@ class World:
         m, d = self.model, self.data
         bx, by = BIN_CENTER
         sx, sy, _ = BIN_SIZE
-        z = TABLE_TOP_Z + 0.008
+        z = TABLE_TOP_Z + BIN_FLOOR_Z + 0.008
         for h in self.clutter_handles:
             b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, h.root_body)
             jnt = m.body_jntadr[b]

@@ -94,18 +94,23 @@ def test_depth_noise_within_the_kinect_spec():
         assert abs(err.mean()) < 0.011 + 0.001 * z0
 
 
-def test_dark_surfaces_and_flagged_ones_lose_depth():
-    cfg = DepthNoiseConfig()
+def test_flagged_surfaces_lose_depth_and_dark_colour_alone_does_not():
     rng = np.random.default_rng(1)
     depth = np.full((100, 100), 1.0, np.float32)
     color = np.full((100, 100, 3), 200, np.uint8)
-    color[:, :50] = 10  # a black half
+    color[:, :50] = 10  # a black half (dark skin, a black sleeve: fine for time-of-flight)
     flagged = np.zeros((100, 100), bool)
-    flagged[:50, 50:] = True  # a bright but "dark"-flagged quarter (IR-absorbing)
-    d = kinect_depth(depth, color, cfg, DepthBias(0.0, 0.0), rng, invalid_mask=flagged)
-    assert (d[:, :50] == 0).mean() > 0.7
+    flagged[:50, 50:] = True  # a bright quarter the object table flags dark (IR-absorbing)
+    shiny = np.zeros((100, 100), bool)
+    shiny[50:, :50] = True
+    d = kinect_depth(depth, color, DepthNoiseConfig(), DepthBias(0.0, 0.0), rng, invalid_mask=flagged)
     assert (d[:50, 50:] == 0).mean() > 0.7
-    assert (d[50:, 50:] == 0).mean() < 0.02
+    assert (d[:, :50] == 0).mean() < 0.02 and (d[50:, 50:] == 0).mean() < 0.02
+    d = kinect_depth(depth, color, DepthNoiseConfig(), DepthBias(0.0, 0.0), rng, shiny_mask=shiny)
+    assert 0.2 < (d[50:, :50] == 0).mean() < 0.9  # in patches
+    # the optional luminance rule blanks the black half too
+    d = kinect_depth(depth, color, DepthNoiseConfig(dark_luminance=0.12), DepthBias(0.0, 0.0), rng)
+    assert (d[:, :50] == 0).mean() > 0.7
 
 
 def test_flying_pixels_and_gaps_at_depth_edges():

@@ -12,7 +12,7 @@ from services.sim.camera import CameraRenderer, intrinsics_from_fovy, project  #
 from services.sim.config import JudgeConfig  # noqa: E402
 from services.sim.oracle import OracleHandover, run_episode  # noqa: E402
 from services.sim.scenario import load_scenario  # noqa: E402
-from services.sim.world import LABEL_HAND, LABEL_OBJECT, LABEL_ROBOT, World  # noqa: E402
+from services.sim.world import BIN_FLOOR_Z, LABEL_HAND, LABEL_OBJECT, LABEL_ROBOT, World  # noqa: E402
 
 
 def trajectory(scenario: str, seed: int, seconds: float = 2.5):
@@ -44,7 +44,7 @@ def test_clutter_world_is_reproducible_and_settled():
     assert len(a.clutter_handles) == 5
     for h in a.clutter_handles:
         z = a.data.xpos[a.model.body(h.root_body).id][2]
-        assert -0.01 < z < 0.25  # in the bin, on the table
+        assert BIN_FLOOR_Z - 0.01 < z < BIN_FLOOR_Z + 0.3  # in the bin, on its stand
 
 
 def test_labels_and_camera_against_the_world():
