@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -43,7 +44,9 @@ def main() -> None:
     index = PointIndex(points)
     q = Q[0]
 
+    load = os.getloadavg()[0]
     print(json.dumps({
+        "load_avg_1min": round(load, 2),
         "spheres": model.num_spheres,
         "points": args.points,
         "batch": args.batch,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -75,11 +76,12 @@ def main() -> None:
     # Ours, in batches.
     solve_ik(kin, targets[: args.batch], seeds[: args.batch], rng=rng)  # warm-up
     ours_q = np.empty_like(q_true)
-    start = time.perf_counter()
+    load = os.getloadavg()[0]
+    start, start_cpu = time.perf_counter(), time.process_time()
     for i in range(0, args.poses, args.batch):
         sl = slice(i, i + args.batch)
         ours_q[sl] = solve_ik(kin, targets[sl], seeds[sl], pos_tol=POS_TOL, rot_tol=ROT_TOL, rng=rng).q
-    ours_time = time.perf_counter() - start
+    ours_time, ours_cpu = time.perf_counter() - start, time.process_time() - start_cpu
     pos, rot = pose_error(kin, ours_q, targets)
     ours_ok = (pos < POS_TOL) & (rot < ROT_TOL)
 
@@ -93,7 +95,7 @@ def main() -> None:
     solver = pytracik.TRAC_IK("link0", "hand", urdf, 0.005, 1e-5, pytracik.SolveType.Speed)
     quats = Rotation.from_matrix(targets[:, :3, :3]).as_quat()  # x, y, z, w
     tracik_q = np.full_like(q_true, np.nan)
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     for k in range(args.poses):
         x, y, z = targets[k, :3, 3]
         qx, qy, qz, qw = quats[k]
@@ -101,7 +103,7 @@ def main() -> None:
         sol = pytracik.ik(solver, seeds[k], x, y, z, qx, qy, qz, qw)
         if sol[0] >= 0:
             tracik_q[k] = sol[1:8]
-    tracik_time = time.perf_counter() - start
+    tracik_time, tracik_cpu = time.perf_counter() - start, time.process_time() - start_cpu
     found = np.all(np.isfinite(tracik_q), axis=1)
     tracik_ok = np.zeros(args.poses, dtype=bool)
     if found.any():
@@ -120,6 +122,11 @@ def main() -> None:
         "tracik_solve_rate": round(float(tracik_ok.mean()), 5),
         "tracik_per_s": round(args.poses / tracik_time, 1),
         "tracik_mean_ms": round(1e3 * tracik_time / args.poses, 4),
+        # CPU time of this process, and the machine's load when it started: on a shared
+        # machine wall-clock rates drop with the load, CPU-time rates much less.
+        "ours_per_cpu_s": round(args.poses / ours_cpu, 1),
+        "tracik_per_cpu_s": round(args.poses / tracik_cpu, 1),
+        "load_avg_1min": round(load, 2),
     }))
 
 
