@@ -95,9 +95,10 @@ PANDA = JointLimits(
     source="libfranka 0.9 'Limits for Panda' (Franka Control Interface documentation)",
 )
 
-# Franka Research 3, from Franka's FCI documentation "Limits for Franka Research 3". The position
-# and velocity figures are the ones libfranka >= 0.10 and franka_description ship; the FR3 also
-# lowers the velocity limit near the position limits (libfranka's
+# Franka Research 3, after Franka's FCI documentation "Limits for Franka Research 3". The position
+# and velocity figures were checked against several public sources that copy that table; the
+# acceleration, jerk and Cartesian figures were NOT re-checked at the source when this was
+# written. The FR3 also lowers the velocity limit near the position limits (libfranka's
 # Robot::getUpperJointVelocityLimits), which a controller for it must apply on top of these.
 # Check every figure against the documentation of the FR3 system version in use before relying
 # on it on hardware; the system is developed against the Panda.
