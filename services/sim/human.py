@@ -112,8 +112,10 @@ def _lerp(a, b, c):
     return tuple(x + (y - x) * c for x, y in zip(a, b))
 
 
-def _grip_pose(grip: str, c: float) -> _Pose:
-    """The finger pose of a grip at closure c in [0, 1] (0 open, 1 tightly closed)."""
+def _grip_pose(grip: str, c: float, ct: float | None = None) -> _Pose:
+    """The finger pose of a grip at closure c in [0, 1] (0 open, 1 tightly closed); ct, the
+    thumb's own closure in the side and end grips (default c)."""
+    ct = c if ct is None else ct
     tucked = (70.0, 85.0, 45.0)
     if grip == BARE_GRIP:
         f = {n: (5.0, 6.0, 4.0) for n in _FINGERS}
@@ -127,8 +129,9 @@ def _grip_pose(grip: str, c: float) -> _Pose:
              "ring": tucked, "little": tucked}
         return _Pose(f, 2.0, _lerp((50, 25, 15), (36, 19, 12), c))
     if grip in ("side", "end"):
+        # The thumb runs along the fingers and curls across the object's near face.
         f = {n: _lerp((10, 15, 10), (46, 54, 34), c) for n in _FINGERS}
-        return _Pose(f, 35.0, _lerp((10, 10, 5), (31, 22, 14), c))
+        return _Pose(f, 10.0, _lerp((8, 8, 4), (35, 25, 15), ct))
     raise HumanModelError(f"unknown grip {grip!r}; grips are {GRIPS + (BARE_GRIP,)}")
 
 
@@ -222,6 +225,19 @@ def _closure(grip: str, obj: ObjectSpec | None, scale: float) -> float:
     return _solve_closure(lambda c: _wrap_reach(grip, c), 0.85 * depth / scale)
 
 
+def _thumb_closure(grip: str, obj: ObjectSpec | None, scale: float) -> float | None:
+    """Side and end grips: the thumb tip lies on the object's near face (z = its depth)."""
+    if obj is None or grip not in ("side", "end"):
+        return None
+    _, depth = _grip_axes(grip, obj)
+    tip_z = lambda ct: float(_thumb_points(_grip_pose(grip, 0.0, ct))[-1][2])
+    return _solve_closure(tip_z, depth / scale + _THUMB[2][2])
+
+
+def _pose_for(grip: str, obj: ObjectSpec | None, scale: float) -> _Pose:
+    return _grip_pose(grip, _closure(grip, obj, scale), _thumb_closure(grip, obj, scale))
+
+
 def object_grip_pose(grip: str, obj: ObjectSpec, params: HandParams) -> np.ndarray:
     """(4, 4) pose of the object frame (bounding-box centre) in the palm frame for this grip."""
     s = params.scale
@@ -230,7 +246,7 @@ def object_grip_pose(grip: str, obj: ObjectSpec, params: HandParams) -> np.ndarr
     if grip == "palm_up":
         p = np.array([0.02 * s, 0.0, ext_palm[2] / 2 + 0.001])
     elif grip == "pinch_top":
-        pose = _grip_pose(grip, _closure(grip, obj, s))
+        pose = _pose_for(grip, obj, s)
         tip_i = _finger_points("index", pose.fingers["index"])[-1] * s
         tip_t = _thumb_points(pose)[-1] * s
         mid = (tip_i + tip_t) / 2
@@ -239,14 +255,15 @@ def object_grip_pose(grip: str, obj: ObjectSpec, params: HandParams) -> np.ndarr
     else:
         # Side and end grips: the object's far side (+x) rests against the curling fingers, just
         # inside their middle joints, and its near side on the palm.
-        pose = _grip_pose(grip, _closure(grip, obj, s))
+        pose = _pose_for(grip, obj, s)
         pip = _finger_points("middle", pose.fingers["middle"])[1] * s
         x_face = pip[0] - _FINGERS["middle"][2][1] * s
         x = x_face - ext_palm[0] / 2
         if grip == "end" and ext_palm[0] > 0.1 * s and depth < 0.02 * s:
             x = 0.06 * s    # a wide sheet: centred on the fist rather than along the forearm
         if grip == "side":
-            p = np.array([x, 0.0, depth / 2 + 0.001])
+            # Held below its middle (palm -y is up), so the top stands clear of the thumb.
+            p = np.array([x, -0.15 * ext_palm[1], depth / 2 + 0.001])
         else:
             # The fist holds the last 35 % (at most a hand's width) of the object's -x end; the
             # rest leaves it on the thumb side.
@@ -289,7 +306,7 @@ def add_human(spec: mujoco.MjSpec, parent: mujoco.MjsBody, params: HandParams, g
     # The thenar pad, so the thumb joins the palm.
     geom("thenar", mujoco.mjtGeom.mjGEOM_ELLIPSOID, params.skin_rgba, skin,
          pos=[-0.015 * s, -0.028 * s, -0.012 * s], size=[0.03 * s, 0.016 * s, 0.013 * s])
-    pose = _grip_pose(grip, _closure(grip, obj, s))
+    pose = _pose_for(grip, obj, s)
     for fname, flex in pose.fingers.items():
         pts = [p * s for p in _finger_points(fname, flex)]
         for k in range(3):
