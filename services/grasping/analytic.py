@@ -37,6 +37,7 @@ from common.robot import gripper as gr
 class AnalyticParams:
     max_object_points: int = 1024
     max_hand_points: int = 512
+    voxel: float = 0.004            # object points are averaged per voxel of this size (m)
     normal_k: int = 12
     pair_samples: int = 96          # seed points for antipodal pairs per sampling call
     tangent_samples: int = 64       # seed points for tangent pinches per sampling call
@@ -50,24 +51,41 @@ class AnalyticParams:
     robot_origin: tuple[float, float, float] = (0.0, 0.0, 0.4)
     prefer_robot_side: float = 1.0   # weight of "approach from the robot"
     prefer_away_from_hand: float = 1.0  # weight of "not from behind the human hand"
+    # Camera position in base: orients normals and mirrors the visible surface to guess the
+    # unseen back (see complete_back). None: no completion, normals point away from the centroid.
+    viewpoint: tuple[float, float, float] | None = (0.30, -0.85, 0.50)
+    complete_back: bool = True
 
 
 @dataclass(frozen=True)
 class Frame:
     """One cloud, prepared once: subsampled points, normals and the preferred approach."""
 
-    points: np.ndarray       # (N, 3) object points, base frame
+    points: np.ndarray       # (N, 3) object points, base frame (with the mirrored back side)
     normals: np.ndarray      # (N, 3) unit, outward
     hand: np.ndarray         # (H, 3) hand points, base frame
     centroid: np.ndarray     # (3,)
     preferred_approach: np.ndarray  # (3,) unit vector the approach axis z should align with
-    tree: cKDTree
+    raw: np.ndarray          # (M, 3) the observed object points only (what a learned model sees)
 
 
 def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     if len(points) <= n:
         return points
     return points[rng.choice(len(points), n, replace=False)]
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point (the mean) per occupied voxel: the same surface gives nearly the same points
+    frame after frame, where a random subset would make every score flicker."""
+    if len(points) == 0 or voxel <= 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    out = np.zeros((len(counts), 3))
+    np.add.at(out, inv, points)
+    return out / counts[:, None]
 
 
 def estimate_normals(points: np.ndarray, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
@@ -108,14 +126,43 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(n, 1e-12)
 
 
+def complete_back(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray,
+                  percentile: float = 95.0) -> tuple[np.ndarray, np.ndarray]:
+    """The unseen back of the object, guessed by mirroring the visible points through the plane
+    normal to the viewing direction at the depth of the deepest visible points (the silhouette
+    of a convex object lies there). Conservative for collision checks, and it gives the
+    antipodal partners a single view never sees."""
+    v = _unit(points.mean(axis=0) - viewpoint)
+    depth = (points - viewpoint) @ v
+    plane = np.percentile(depth, percentile)
+    front = depth < plane - 0.003
+    mirrored = points[front] + (2.0 * (plane - depth[front]))[:, None] * v
+    m_normals = normals[front] - 2.0 * (normals[front] @ v)[:, None] * v
+    return mirrored, m_normals
+
+
 def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np.ndarray | None,
                   params: AnalyticParams, rng: np.random.Generator) -> Frame:
-    pts = _subsample(np.asarray(object_points, np.float64), params.max_object_points, rng)
+    obj = np.asarray(object_points, np.float64).reshape(-1, 3)
     hand = _subsample(np.asarray(hand_points, np.float64).reshape(-1, 3), params.max_hand_points, rng)
-    tree = cKDTree(pts)
-    normals = estimate_normals(pts, params.normal_k, tree)
-    c = pts.mean(axis=0)
-    return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), tree)
+    raw = _subsample(obj, params.max_object_points, rng)
+    obj = voxel_downsample(obj, params.voxel)
+    if params.viewpoint is None or len(raw) < 3:
+        pts = raw
+        normals = estimate_normals(pts, params.normal_k)
+    else:
+        eye = np.asarray(params.viewpoint, float)
+        # the visible surface faces the camera: that orients the normals of a partial cloud
+        # better than "away from the centroid" (which lies on a face seen head-on)
+        pts = _subsample(obj, int(params.max_object_points * 0.6), rng)
+        normals = estimate_normals(pts, params.normal_k)
+        flip = np.einsum("ni,ni->n", normals, eye - pts) < 0
+        normals[flip] *= -1
+        if params.complete_back:
+            back, back_n = complete_back(pts, normals, eye)
+            pts, normals = np.concatenate([pts, back]), np.concatenate([normals, back_n])
+    c = pts.mean(axis=0) if len(pts) else np.zeros(3)
+    return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), raw)
 
 
 # --- candidates --------------------------------------------------------------------------------
@@ -286,9 +333,32 @@ def score(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.n
     centring = (np.exp(-((yc / 0.012) ** 2)) * np.exp(-((xc / 0.006) ** 2))
                 * np.exp(-(((zc - params.contact_depth) / 0.015) ** 2)))
     pref = 0.5 + 0.25 * (1.0 + poses[:, :3, 2] @ frame.preferred_approach)
-    s = (0.2 + 0.8 * antipodal) * fill * centring * pref
+    # room between the object and each open finger: depth noise and a slightly wrong guess of
+    # the unseen back make a grasp that fills the opening collide
+    room = np.clip((gr.MAX_WIDTH - width - 0.004) / 0.016, 0.0, 1.0)
+    s = (0.2 + 0.8 * antipodal) * fill * centring * pref * (0.3 + 0.7 * room)
     ok = (~collide) & (n_in >= params.min_points_in_region) & (width < gr.MAX_WIDTH - 0.004)
     return np.where(ok, s, 0.0), np.clip(width, 0.0, gr.MAX_WIDTH)
+
+
+def object_gate(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.ndarray, np.ndarray]:
+    """(G,) 1.0 where the open gripper (and its approach) is free of object points and object
+    points lie between the fingers within the opening, else 0.0; and the closing widths. The
+    geometric part of `score`, used to gate a learned evaluator."""
+    G = len(poses)
+    if not G or not len(frame.points):
+        return np.zeros(G), np.zeros(G)
+    local = _local(poses, frame.points)
+    inside = closing_mask(local, gr.MAX_WIDTH)
+    hits = swept_gripper_mask(local, gr.MAX_WIDTH, 0.0, params.approach_corridor) & ~inside
+    n_in = inside.sum(axis=1)
+    y = local[..., 1]
+    ymin = np.where(inside, y, np.inf).min(axis=1)
+    ymax = np.where(inside, y, -np.inf).max(axis=1)
+    width = np.where(n_in > 0, ymax - ymin, 0.0)
+    ok = ((hits.sum(axis=1) <= params.object_collision_tolerance) & (n_in >= params.min_points_in_region)
+          & (width < gr.MAX_WIDTH - 0.004))
+    return ok.astype(np.float64), np.clip(width, 0.0, gr.MAX_WIDTH)
 
 
 def sample(frame: Frame, n: int, rng: np.random.Generator, params: AnalyticParams,

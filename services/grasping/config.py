@@ -29,7 +29,17 @@ class GraspingConfig(ServiceConfig):
     perturb_m: float = Field(default=0.02, ge=0, description="half-range of the uniform translation perturbation")
     min_score: float = Field(default=0.05, ge=0, le=1, description="grasps scoring below this on a new cloud are dropped")
     resample_below: int = Field(default=100, ge=0, description="resample from the sampler when fewer grasps survive")
+    acceptance_power: float = Field(
+        default=4.0, gt=0,
+        description="1 = paper eq. 1 exactly; > 1 accepts worse perturbations with (f'/f)^power (tempered MH): "
+                    "a still object then gives a still best grasp (bench/grasping.py jitter)")
+    keep_best_margin: float = Field(default=0.3, ge=0, le=1,
+                                    description="last frame's best stays first while within this fraction of the top")
     hand_margin: float = Field(default=0.01, ge=0, description="clearance (m) of the gripper from hand points")
+    camera_position: tuple[float, float, float] | None = Field(
+        default=(0.30, -0.85, 0.50),
+        description="camera position in base (the sim's by default): orients normals and mirrors the visible "
+                    "surface to guess the object's unseen back; null = no completion")
     follow_palm: bool = Field(default=True, description="carry the kept set with the palm's motion before refining")
     follow_palm_deadband_m: float = Field(default=0.004, ge=0, description="palm moves below this are tracker noise")
     follow_palm_deadband_deg: float = Field(default=3.0, ge=0, description="palm turns below this are tracker noise")

@@ -22,7 +22,7 @@ hand does not shake the grasps; `follow_palm = false` gives the paper's behaviou
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -81,6 +81,9 @@ class PipelineParams:
     # The last frame's best grasp stays first while it scores within this fraction of the
     # best: near-equal grasps otherwise swap places on sensor noise and the "best" jumps.
     keep_best_margin: float = 0.15
+    # Grasps are ranked (and published) by their score smoothed over frames, per id:
+    # s <- a * f(g) + (1 - a) * s. A single noisy frame then cannot reorder the set.
+    score_smoothing: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -124,6 +127,7 @@ class GraspPipeline:
         self.next_id = 0
         self.last_palm: np.ndarray | None = None
         self.best_id: int | None = None
+        self._smoothed: dict[int, float] = {}
 
     def _carry(self, palm_T: np.ndarray | None) -> bool:
         p = self.params
@@ -136,6 +140,13 @@ class GraspPipeline:
             return False
         self.state = self.state.transformed(delta)
         return True
+
+    def _smooth(self, state: GraspState) -> GraspState:
+        a = self.params.score_smoothing
+        old = np.array([self._smoothed.get(int(i), np.nan) for i in state.ids])
+        new = np.where(np.isnan(old), state.scores, a * state.scores + (1 - a) * np.nan_to_num(old))
+        self._smoothed = {int(i): float(v) for i, v in zip(state.ids, new)}
+        return replace(state, scores=new).sorted()
 
     def _keep_incumbent(self, state: GraspState) -> GraspState:
         if not len(state):
@@ -178,16 +189,18 @@ class GraspPipeline:
             return p, s, w
 
         res = refine_step(self.state, score, hand, sample, self.rng, self.params.refine, self.next_id)
-        self.state, self.next_id = self._keep_incumbent(res.state), res.next_id
+        self.state, self.next_id = self._keep_incumbent(self._smooth(res.state)), res.next_id
         return FrameResult(self.state, res, carried)
 
 
 def pipeline_from_config(cfg) -> GraspPipeline:
     """The pipeline a `GraspingConfig` asks for (sampler, evaluator, checkpoint, device)."""
-    a_params = analytic.AnalyticParams(max_object_points=cfg.max_object_points, hand_margin=cfg.hand_margin)
+    a_params = analytic.AnalyticParams(max_object_points=cfg.max_object_points, hand_margin=cfg.hand_margin,
+                                       viewpoint=cfg.camera_position)
     params = PipelineParams(
         refine=RefineParams(n_grasps=cfg.n_grasps, perturb_m=cfg.perturb_m, min_score=cfg.min_score,
-                            resample_below=cfg.resample_below),
+                            resample_below=cfg.resample_below, acceptance_power=cfg.acceptance_power),
+        keep_best_margin=cfg.keep_best_margin,
         analytic=a_params,
         follow_palm=cfg.follow_palm,
         follow_palm_deadband_m=cfg.follow_palm_deadband_m,
@@ -207,7 +220,8 @@ def pipeline_from_config(cfg) -> GraspPipeline:
 
             models = backends.get("_models") or load_models(cfg.checkpoint, cfg.device, cfg.torch_threads)
             backends["_models"] = models  # type: ignore[assignment]
-            backends[kind] = GraspNetBackend(models, per_grasp=(kind == "graspnet_full"), analytic=a_params)
+            backends[kind] = GraspNetBackend(models, per_grasp=(kind == "graspnet_full"),
+                                              analytic_params=a_params)
         return backends[kind]
 
     sampler = get(cfg.sampler)

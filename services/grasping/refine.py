@@ -8,7 +8,8 @@ with the analytic evaluator, 6-DOF GraspNet's evaluator or a test's stub.
 One step, for every grasp g of the last set:
   1. g' = g + dT, dT uniform in [-perturb_m, perturb_m]^3 (base frame), rotation unchanged;
   2. f(g) and f(g') on the NEW cloud; keep g' with probability min(f(g') / f(g), 1)
-     (f(g) floored at `eps`, as the original 6-DOF GraspNet code does), else keep g;
+     (f(g) floored at `eps`, as the original 6-DOF GraspNet code does), else keep g; an
+     `acceptance_power` above 1 tempers the ratio (see RefineParams);
   3. drop grasps that collide with the hand cloud (paper) and grasps whose score on the new cloud
      fell below `min_score` (they no longer grasp anything: the object moved away from them);
   4. when fewer than `resample_below` survive, top the set up to `n_grasps` from the sampler
@@ -72,6 +73,9 @@ class RefineParams:
     min_score: float = 0.05
     resample_below: int = 100
     eps: float = 1e-4
+    # 1.0 is eq. 1 exactly. Above 1 the chain targets f^power instead of f (tempered MH): it
+    # stays nearer the evaluator's maxima, so a still object gives a still best grasp.
+    acceptance_power: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -84,12 +88,16 @@ class RefineResult:
     resampled: int
 
 
-def mh_accept(f_old: np.ndarray, f_new: np.ndarray, u: np.ndarray, eps: float = 1e-4) -> np.ndarray:
+def mh_accept(f_old: np.ndarray, f_new: np.ndarray, u: np.ndarray, eps: float = 1e-4,
+              power: float = 1.0) -> np.ndarray:
     """Eq. 1: accept g' when u <= min(f(g') / f(g), 1), u ~ U[0, 1); f(g) floored at eps.
 
-    A better (or equal) grasp is always accepted, a worse one with probability f(g') / f(g).
+    A better (or equal) grasp is always accepted, a worse one with probability f(g') / f(g)
+    (with power != 1: (f(g') / f(g)) ** power).
     """
     ratio = np.asarray(f_new, np.float64) / np.maximum(np.asarray(f_old, np.float64), eps)
+    if power != 1.0:
+        ratio = ratio ** power
     return np.asarray(u) <= np.minimum(ratio, 1.0)
 
 
@@ -117,7 +125,7 @@ def refine_step(
         s, w = score(np.concatenate([state.poses, cand]))
         n = len(state)
         f_old, f_new, w_old, w_new = s[:n], s[n:], w[:n], w[n:]
-        acc = mh_accept(f_old, f_new, rng.random(n), params.eps)
+        acc = mh_accept(f_old, f_new, rng.random(n), params.eps, params.acceptance_power)
         accepted = int(acc.sum())
         state = GraspState(
             np.where(acc[:, None, None], cand, state.poses),

@@ -12,7 +12,8 @@ from tests.grasping.clouds import blob, box_cloud, cylinder_cloud
 
 VIEW = np.array([1.0, 0.0, -0.3])  # camera beside the robot, looking at the handover zone
 OBJ = np.array([0.6, 0.0, 0.4])
-P = analytic.AnalyticParams()
+EYE = OBJ - 0.9 * VIEW / np.linalg.norm(VIEW)  # where the camera of these clouds stands
+P = analytic.AnalyticParams(viewpoint=tuple(EYE))
 
 
 @pytest.fixture
@@ -27,6 +28,17 @@ def bottle(rng):
     palm = np.eye(4)
     palm[:3, 3] = OBJ + [0.06, 0.0, -0.09]
     return obj, hand, palm
+
+
+def test_back_completion_mirrors_the_visible_half(rng):
+    obj = cylinder_cloud(OBJ, 0.03, 0.16, 900, VIEW, rng)
+    frame = analytic.prepare_frame(obj, np.zeros((0, 3)), None, P, rng)
+    # the visible half of the cylinder plus its mirror: points all around the axis
+    radial = frame.points[:, :2] - OBJ[:2]
+    ang = np.arctan2(radial[:, 1], radial[:, 0])
+    assert np.histogram(ang, bins=8, range=(-np.pi, np.pi))[0].min() > 10
+    assert np.median(np.abs(np.linalg.norm(radial, axis=1) - 0.03)) < 0.005
+    assert len(frame.raw) == len(obj) and len(frame.points) > len(frame.raw) * 0.6 * 1.5
 
 
 def test_normals_by_pca_are_unit_and_outward(rng):
@@ -55,7 +67,7 @@ def test_grasp_frames_follow_the_convention(bottle, rng):
         assert y.max() - y.min() <= gr.MAX_WIDTH
     assert np.all(widths <= gr.MAX_WIDTH)
     tcp = gr.grasp_to_tcp(poses)[:, :3, 3]
-    assert np.all(np.linalg.norm(tcp[:, :2] - OBJ[:2], axis=1) < 0.06)
+    assert np.all(np.linalg.norm(tcp[:, :2] - OBJ[:2], axis=1) < 0.03 + 0.05)  # radius + reach
     # the open gripper meets at most a few stray object points (sensor noise is tolerated)
     for k in range(len(poses)):
         local = (frame.points[~inside[k]] - poses[k, :3, 3]) @ poses[k, :3, :3]
@@ -92,13 +104,13 @@ def test_hand_filter_rejects_a_grasp_through_the_hand_and_keeps_one_clear(rng):
     clear_but_margin[:3, 3] = [0.6, 0.0, 0.4 + 0.03 + 0.025 + gr.FINGER_BASE_Z + gr.FINGER_LENGTH]
     poses = np.stack([through, clear, clear_but_margin])
     assert analytic.hand_collision(frame, poses, P).tolist() == [True, False, False]
-    wide = analytic.AnalyticParams(hand_margin=0.05)
+    wide = analytic.AnalyticParams(hand_margin=0.05, viewpoint=tuple(EYE))
     assert analytic.hand_collision(frame, poses, wide).tolist() == [True, False, True]
     # the approach corridor: a grasp whose straight approach passes through the hand
     behind = np.eye(4)
     behind[:3, 3] = [0.6, 0.0, 0.45]  # approaching +z from below: the hand is on the way in
     assert analytic.hand_collision(frame, behind[None], P)[0]
-    assert not analytic.hand_collision(frame, behind[None], analytic.AnalyticParams(approach_corridor=0.0))[0]
+    assert not analytic.hand_collision(frame, behind[None], analytic.AnalyticParams(approach_corridor=0.0, viewpoint=tuple(EYE)))[0]
 
 
 def test_score_prefers_centred_grasps(rng):
@@ -111,7 +123,7 @@ def test_score_prefers_centred_grasps(rng):
     g[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
     g[:3, 3] = OBJ - 0.0854 * z
     off = g.copy()
-    off[:3, 3] += 0.012 * g[:3, 0]
+    off[:3, 3] += 0.012 * g[:3, 1]  # off-centre between the fingers
     s, w = analytic.score(frame, np.stack([g, off]), P)
     assert s[0] > 0 and s[0] > s[1]
     assert w[0] == pytest.approx(0.04, abs=0.004)

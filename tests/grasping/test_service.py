@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -31,19 +32,21 @@ def test_service_publishes_grasps_and_counts_bad_clouds(bus, start_service):
     grasps = bus.subscribe("grasping/grasps", m.GraspSet, queue=50)
     metrics = bus.subscribe("metrics/grasping", m.ServiceMetrics)
     pub = bus.publisher("perception/clouds", m.HandObjectClouds)
-    svc = start_service("services.grasping.service", "--set", "publish_best=50")
+    eye = OBJ - 0.9 * VIEW / np.linalg.norm(VIEW)
+    svc = start_service("services.grasping.service", "--set", "publish_best=50",
+                        "--set", "camera_position=" + json.dumps([float(v) for v in eye]))
     assert wait_for(lambda: "grasping" in bus.live_services(0.5), timeout=30), svc.log()
 
-    sources = []
-    for k in range(5):
+    # publish at 5 Hz until three grasp sets came back (the service keeps only the newest cloud)
+    sources, got = [], []
+    deadline = time.monotonic() + 30
+    while len(got) < 3 and time.monotonic() < deadline:
         now = time.time_ns()
-        sources.append(now - 1000 * k - 7)
+        sources.append(now - 7)
         pub.put(_clouds(rng, now, sources[-1]))
-        time.sleep(0.15)
-    got = wait_for(lambda: grasps.drain() or None, timeout=10)
-    assert got, svc.log()
-    time.sleep(0.3)
-    got += grasps.drain()
+        time.sleep(0.2)
+        got += grasps.drain()
+    assert len(got) >= 3, svc.log()
     assert {g.header.source_stamp_ns for g in got} <= set(sources)
     last = got[-1]
     assert 0 < len(last.poses) <= 50
@@ -54,31 +57,28 @@ def test_service_publishes_grasps_and_counts_bad_clouds(bus, start_service):
     # ids carry over between frames
     assert len(set(got[-1].ids.tolist()) & set(got[-2].ids.tolist())) > 0
 
-    # bad clouds: empty, huge (1 m wide), NaN (built without validation: the bus must catch it)
+    # bad clouds, one at a time (the service keeps only the newest cloud): empty, huge (1 m wide),
+    # NaN (built without validation: the bus must catch it)
+    def counter(name):
+        msg = metrics.latest()
+        if msg is None:
+            return 0
+        return msg.decode_errors.get("perception/clouds", 0) if name == "decode" else msg.counters.get(name, 0)
+
     now = time.time_ns()
     pub.put(_clouds(rng, now, now, obj=np.zeros((0, 3), np.float32)))
-    time.sleep(0.1)
+    assert wait_for(lambda: counter("rejected_empty") >= 1, timeout=10), (metrics.latest(), svc.log())
     huge = rng.uniform(-0.5, 0.5, (500, 3)).astype(np.float32) + OBJ.astype(np.float32)
     pub.put(_clouds(rng, time.time_ns(), now, obj=huge))
-    time.sleep(0.1)
+    assert wait_for(lambda: counter("rejected_huge") >= 1, timeout=10), (metrics.latest(), svc.log())
     good = _clouds(rng, time.time_ns(), now)
     nan_obj = good.object_points.copy()
     nan_obj[10] = np.nan
     bad = m.HandObjectClouds.model_construct(header=good.header, hand_points=good.hand_points,
                                              object_points=nan_obj, palm=good.palm)
     pub.put_bytes(codec.encode(bad))
-
-    def counted():
-        msg = metrics.latest()
-        if msg is None:
-            return None
-        c = msg.counters
-        ok = (c.get("rejected_empty", 0) >= 1 and c.get("rejected_huge", 0) >= 1
-              and msg.decode_errors.get("perception/clouds", 0) >= 1 and c.get("published", 0) >= 1)
-        return msg if ok else None
-
-    msg = wait_for(counted, timeout=8)
-    assert msg is not None, (metrics.latest(), svc.log())
+    assert wait_for(lambda: counter("decode") >= 1, timeout=10), (metrics.latest(), svc.log())
+    msg = metrics.latest()
     assert msg.counters["rejected"] >= 2
     assert svc.alive()
     assert svc.stop() == 0

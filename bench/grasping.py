@@ -1,0 +1,265 @@
+"""Benchmark of the grasping stage on the sim's 28 paper objects held in front of the robot.
+
+    .venv/bin/python bench/grasping.py                 # everything (a few minutes on 2 cores)
+    .venv/bin/python bench/grasping.py --objects 6 --no-bus
+
+Scene per object (services/sim/objects.py builds it; the physics test is services/grasping/
+physics.py): the object in a seeded "held" pose in the handover zone (0.6 m in front of the
+robot, 0.4 m up, random yaw, tilt up to 30 degrees); its partial cloud ray-cast from the sim's
+camera position (0.30, -0.85, 0.50) with 2 mm depth noise and a fresh noise draw each frame; a
+palm-sized slab of hand points pressed against the object's far side (+x, where the giver
+stands), with the palm pose at its centre. The giver's fingers do not occlude the object here
+(no human model): a lighter scene than the full sim, so the numbers isolate the grasping stage.
+
+Fields (one JSON object):
+- top10_success_<method>: share of the 10 best grasps after 6 refined frames that hold the
+  object in the physics test (close, lift, shake), mean over objects; analytic, graspnet (VAE
+  sampler + fast evaluator), graspnet_analytic (analytic sampler + fast evaluator);
+- hand_collisions: grasps published (best 100 per frame, every frame) whose open gripper touches
+  a hand point, default method; hand_collisions_by_method likewise per method;
+- jitter_cm, jitter_deg: mean motion of the best grasp between consecutive frames, object
+  still (so base = object frame), default method; jitter_cm_resample / jitter_deg_resample: the
+  same when the set is sampled anew every frame (no refinement: the paper's motivation);
+- hz_200: refinement steps per second (1 / median step time) of the default configuration with
+  200 grasps; hz_200_graspnet_fast: the fast GraspNet evaluator; hz_200_graspnet: the paper's
+  per-grasp PointNet++ evaluator (hz_200_graspnet_cuda where CUDA exists);
+- p50_ms / p99_ms: cloud in to grasps out through a real handover-grasping process on zenoh
+  loopback (publish perception/clouds, receive grasping/grasps with that source stamp).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common.geometry import make_transform, matrix_to_pose, rotation_angle  # noqa: E402
+from common.robot import gripper as gr  # noqa: E402
+from services.grasping import physics  # noqa: E402
+from services.grasping.config import GraspingConfig  # noqa: E402
+from services.grasping.pipeline import pipeline_from_config  # noqa: E402
+
+CAMERA = np.array([0.30, -0.85, 0.50])
+ZONE = np.array([0.60, 0.0, 0.40])
+DEFAULT = "analytic"
+
+
+def _rot(axis, ang):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * K @ K
+
+
+class Scene:
+    """One sim object in its held pose: physics world, clouds, hand slab."""
+
+    def __init__(self, name: str, rng: np.random.Generator):
+        from services.sim import objects
+
+        spec = physics.new_spec()
+        self.handle = objects.add_object(spec, spec.worldbody, objects.get_object(name), name="object")
+        self.model = spec.compile()
+        self.phys = physics.GraspPhysics(self.model)
+        yaw = rng.uniform(-np.pi, np.pi)
+        tilt = np.radians(rng.uniform(0, 30))
+        R = _rot([0, 0, 1], yaw) @ _rot([1, 0, 0], tilt)
+        self.pose = make_transform(R, ZONE)
+        self.rng = rng
+        m, d = self.model, self.phys.d
+        mujoco.mj_resetData(m, d)
+        d.qpos[self.phys.obj_joint_qpos:self.phys.obj_joint_qpos + 3] = ZONE
+        d.qpos[self.phys.obj_joint_qpos + 3:self.phys.obj_joint_qpos + 7] = physics.matrix_to_quat(R)
+        d.qpos[self.phys.hand_qpos:self.phys.hand_qpos + 3] = [10.0, 10.0, 10.0]
+        mujoco.mj_forward(m, d)
+        clean = self._cast(noise=0.0)
+        self.ok = len(clean) >= 40
+        if not self.ok:
+            return
+        # a palm slab against the far side (+x) of the object, at its middle height
+        far = clean[clean[:, 0] > np.percentile(clean[:, 0], 90)] if len(clean) > 10 else clean
+        c = np.array([clean[:, 0].max() + 0.02, clean[:, 1].mean(), clean[:, 2].mean() - 0.02])
+        g = np.stack(np.meshgrid(np.linspace(-0.01, 0.01, 3), np.linspace(-0.04, 0.04, 12),
+                                 np.linspace(-0.045, 0.045, 14), indexing="ij"), -1).reshape(-1, 3)
+        self.hand = (g + c).astype(np.float32)
+        self.palm = make_transform(np.eye(3), c)
+        del far
+
+    def _cast(self, noise: float) -> np.ndarray:
+        eye = CAMERA + (self.rng.normal(0, 0.002, 3) if noise else 0.0)
+        pts = physics.object_cloud(self.model, self.phys.d, self.phys.obj_geoms, eye, ZONE, 160, 160, fov_deg=18.0)
+        if noise and len(pts):
+            ray = pts - eye
+            ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+            pts = pts + ray * self.rng.normal(0, noise, (len(pts), 1))
+        return pts.astype(np.float32)
+
+    def cloud(self) -> np.ndarray:
+        return self._cast(noise=0.002)
+
+    def success(self, grasps: np.ndarray) -> np.ndarray:
+        return self.phys.test_many(grasps, object_pose=self.pose)
+
+
+def _cfg(method: str, **kw) -> GraspingConfig:
+    sampler, evaluator = {"analytic": ("analytic", "analytic"), "graspnet": ("graspnet", "graspnet"),
+                          "graspnet_analytic": ("analytic", "graspnet"),
+                          "graspnet_full": ("analytic", "graspnet_full")}[method]
+    return GraspingConfig(sampler=sampler, evaluator=evaluator, device="cpu", **kw)
+
+
+def run_method(scenes: list[Scene], method: str, frames: int = 6) -> dict:
+    succ, hand_hits, steps = [], 0, []
+    for k, sc in enumerate(scenes):
+        pl = pipeline_from_config(_cfg(method, seed=k))
+        res = None
+        for f in range(frames):
+            cloud = sc.cloud()
+            t0 = time.perf_counter()
+            res = pl.process(cloud, sc.hand, sc.palm)
+            if f:
+                steps.append(time.perf_counter() - t0)
+            top = res.state.poses[:100]
+            if len(top):
+                hand_hits += int(gr.gripper_collision(top, sc.hand).sum())
+        top10 = res.state.poses[:10]
+        succ.append(float(sc.success(top10).mean()) if len(top10) else 0.0)
+    return {"top10_success": float(np.mean(succ)), "hand_collisions": hand_hits,
+            "per_object": [round(s, 2) for s in succ], "step_ms_median": 1e3 * float(np.median(steps))}
+
+
+def jitter(scenes: list[Scene], method: str, resample: bool, frames: int = 12) -> tuple[float, float]:
+    cms, degs = [], []
+    for k, sc in enumerate(scenes):
+        pl = pipeline_from_config(_cfg(method, seed=100 + k))
+        if resample:
+            pl.params = type(pl.params)(**{**pl.params.__dict__, "resample_every_frame": True})
+        prev = None
+        for _ in range(frames):
+            st = pl.process(sc.cloud(), sc.hand, sc.palm).state
+            if not len(st):
+                prev = None
+                continue
+            best = st.poses[0]
+            if prev is not None:
+                cms.append(100 * np.linalg.norm(best[:3, 3] - prev[:3, 3]))
+                # the hand is symmetric: a grasp and its 180-degree flip are the same grasp
+                degs.append(np.degrees(min(rotation_angle(best[:3, :3], prev[:3, :3]),
+                                           rotation_angle(gr.flip_about_z(best)[:3, :3], prev[:3, :3]))))
+            prev = best
+    return float(np.mean(cms)), float(np.mean(degs))
+
+
+def rate(scene: Scene, method: str, steps: int) -> float:
+    pl = pipeline_from_config(_cfg(method, n_grasps=200, resample_below=0))
+    # fill the set to 200 once (resampling off afterwards), then time pure refinement steps
+    pl.params = type(pl.params)(**{**pl.params.__dict__,
+                                   "refine": type(pl.params.refine)(n_grasps=200, resample_below=200)})
+    pl.process(scene.cloud(), scene.hand, scene.palm)
+    pl.params = type(pl.params)(**{**pl.params.__dict__,
+                                   "refine": type(pl.params.refine)(n_grasps=200, resample_below=0, min_score=0.0)})
+    times = []
+    for _ in range(steps):
+        c = scene.cloud()
+        t0 = time.perf_counter()
+        pl.process(c, scene.hand, scene.palm)
+        times.append(time.perf_counter() - t0)
+    return 1.0 / float(np.median(times))
+
+
+def bus_latency(scene: Scene, n: int = 40) -> tuple[float, float]:
+    from common import messages as m
+    from common.bus import Bus, local_config
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    conf = Path(tempfile.mkdtemp()) / "z.json5"
+    conf.write_text(json.dumps(local_config(port)))
+    cell = f"bench{os.getpid()}"
+    proc = subprocess.Popen([sys.executable, "-m", "services.grasping.service", "--zenoh-config", str(conf),
+                             "--cell", cell, "--set", "rate_hz=500"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    lat = []
+    try:
+        with Bus.open(conf, cell) as bus:
+            sub = bus.subscribe("grasping/grasps", m.GraspSet, queue=8)
+            pub = bus.publisher("perception/clouds", m.HandObjectClouds)
+            deadline = time.time() + 30
+            while "grasping" not in bus.live_services(0.5) and time.time() < deadline:
+                time.sleep(0.2)
+            for k in range(n + 3):
+                stamp = time.time_ns()
+                msg = m.HandObjectClouds(header=m.Header(stamp_ns=stamp, source_stamp_ns=stamp),
+                                         hand_points=scene.hand, object_points=scene.cloud(),
+                                         palm=matrix_to_pose(scene.palm))
+                t0 = time.perf_counter()
+                pub.put(msg)
+                while True:
+                    g = sub.wait(2.0)
+                    if g is None or g.header.source_stamp_ns == stamp:
+                        break
+                if g is not None and k >= 3:
+                    lat.append(1e3 * (time.perf_counter() - t0))
+                time.sleep(0.05)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    return float(np.percentile(lat, 50)), float(np.percentile(lat, 99))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--objects", type=int, default=28, help="how many of the 28 paper objects")
+    ap.add_argument("--no-bus", action="store_true", help="skip the p50_ms measurement through a process")
+    ap.add_argument("--no-graspnet", action="store_true", help="analytic only")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    from services.sim.objects import PAPER_OBJECTS
+    from services.grasping import graspnet
+
+    rng = np.random.default_rng(args.seed)
+    scenes = [Scene(n, rng) for n in PAPER_OBJECTS[: args.objects]]
+    skipped = [n for n, s in zip(PAPER_OBJECTS, scenes) if not s.ok]
+    scenes = [s for s in scenes if s.ok]
+    out: dict = {"objects": len(scenes), "skipped_objects": skipped, "default": DEFAULT}
+    have_gn = graspnet.DEFAULT_CHECKPOINT.is_file() and not args.no_graspnet
+    methods = ["analytic"] + (["graspnet", "graspnet_analytic"] if have_gn else [])
+    by = {}
+    for meth in methods:
+        by[meth] = run_method(scenes, meth)
+        out[f"top10_success_{meth}"] = by[meth]["top10_success"]
+    if not have_gn:
+        out["top10_success_graspnet"] = None
+    out["hand_collisions"] = by[DEFAULT]["hand_collisions"]
+    out["hand_collisions_by_method"] = {k: v["hand_collisions"] for k, v in by.items()}
+    out["per_object_" + DEFAULT] = dict(zip([n for n in PAPER_OBJECTS if n not in skipped], by[DEFAULT]["per_object"]))
+    out["jitter_cm"], out["jitter_deg"] = jitter(scenes, DEFAULT, resample=False)
+    out["jitter_cm_resample"], out["jitter_deg_resample"] = jitter(scenes, DEFAULT, resample=True)
+    out["hz_200"] = rate(scenes[0], DEFAULT, 15)
+    if have_gn:
+        out["hz_200_graspnet_fast"] = rate(scenes[0], "graspnet_analytic", 10)
+        out["hz_200_graspnet"] = rate(scenes[0], "graspnet_full", 2)
+        out["hz_200_graspnet_cuda"] = None  # this machine has no CUDA device
+    if not args.no_bus:
+        out["p50_ms"], out["p99_ms"] = bus_latency(scenes[0])
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
