@@ -32,6 +32,7 @@ class SelectionConfig(_Section):
     standoff_m: float = Field(0.10, gt=0, le=0.3, description="standoff distance back along the grasp z (paper: 10 cm)")
     push_m: float = Field(0.05, ge=0, le=0.1, description="push into the object along z before closing (paper: 5 cm)")
     flip: bool = Field(True, description="also try every grasp turned 180 degrees about its z")
+    score_memory: float = Field(0.7, ge=0, lt=1, description="per-grasp-id score smoothing: s = m * s_prev + (1 - m) * s_new (ours; 0 = raw scores)")
     switch_margin: float = Field(0.03, ge=0, description="hysteresis: the previous choice ranks as if this much cheaper (ours; 0 = the paper)")
 
 
@@ -50,7 +51,8 @@ class ChecksConfig(_Section):
     ik_iters: int = Field(20, ge=1, description="damped-least-squares iterations per tick (anytime: unconverged targets go on from there next tick)")
     ik_restarts: int = Field(0, ge=0, description="IK rounds from perturbed seeds for the failures, within the tick")
     ik_fail_reseed: int = Field(3, ge=1, description="ticks a grasp may fail IK before it restarts from a perturbed seed")
-    ik_chunk: int = Field(64, ge=0, description="candidates per batched IK call, cheapest first; the next batch only if none passed (0 = all in one call)")
+    ik_chunk: int = Field(16, ge=0, description="first batched IK call: this many cheapest candidates; then 4x bigger batches only while none passed (0 = all in one call)")
+    clearance_hysteresis_m: float = Field(0.005, ge=0, description="the grasp chosen last tick may keep each clearance minus this (a new one must keep it whole)")
     use_table: bool = Field(True, description="reject configurations whose spheres come near the table")
     table: tuple[float, float, float, float, float] = Field((-0.30, 1.00, -0.70, 0.70, 0.0), description="table top x_min, x_max, y_min, y_max, z in base (the sim's cell)")
     table_clearance_m: float = Field(0.02, ge=0, description="arm-to-table clearance")
@@ -83,6 +85,8 @@ class PlannerConfig(ServiceConfig):
     min_hand_points: int = Field(20, ge=1, description="fewer hand points than this: no hand")
     max_obstacle_points: int = Field(500, ge=1, description="hand points sent to control as obstacles (downsampled)")
     max_check_points: int = Field(400, ge=1, description="hand points used in the collision checks (downsampled)")
+    pose_memory: float = Field(0.7, ge=0, lt=1, description="per-grasp-id position smoothing in the palm frame (ours; 0 = raw poses)")
+    keep_missing_s: float = Field(1.0, ge=0, description="keep the chosen grasp as a candidate this long after the grasp set dropped it (moved with the palm)")
     track_distance_m: float = Field(0.25, gt=0, description="distance of the clear tracking pose from the object")
     drop_position: tuple[float, float, float] | None = Field(None, description="drop position of the tcp in base; None = the tcp at home (control's home mode)")
     selection: SelectionConfig = Field(default_factory=SelectionConfig)

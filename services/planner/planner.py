@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common import messages as m
-from common.geometry import matrix_to_pose, pose_to_matrix
+from common.geometry import invert, matrix_to_pose, pose_to_matrix
 from common.robot.gripper import HAND_TCP_OFFSET
 from services.planner.config import PlannerConfig
 from services.planner.select import RobotChecker, Selection, clear_pose, pose_error, select_grasp
@@ -104,6 +104,7 @@ class Planner:
         self.task.reset()
         self.prev_standoff: np.ndarray | None = None
         self.prev_key: tuple[int, bool] | None = None
+        self._tracks: dict[int, tuple[np.ndarray, float, int]] = {}
         self.selection: Selection | None = None
         self.latched: Latched | None = None
         self._last_status: tuple | None = None
@@ -153,8 +154,8 @@ class Planner:
         sel: Selection | None = None
         if fresh["robot"] and vision_fresh and hand_visible and not busy and len(grasps.poses):
             self.checker.update(q, subsample(hand, cfg.max_check_points))
-            sel = select_grasp(np.asarray(grasps.poses), np.asarray(grasps.scores), self.prev_standoff,
-                               self.home_hand, self.weights, ids=np.asarray(grasps.ids),
+            poses, scores, ids = self._smoothed_set(now_ns, grasps, clouds)
+            sel = select_grasp(poses, scores, self.prev_standoff, self.home_hand, self.weights, ids=ids,
                                prev_key=self.prev_key, checker=self.checker)
             if sel.found:
                 self.prev_standoff, self.prev_key = sel.standoff, sel.key
@@ -171,6 +172,47 @@ class Planner:
         command = self._command(now_ns, decision, sel, clouds, obstacles, T_hand)
         status = self._status(now_ns, decision, sel)
         return TickResult(command, status, decision, sel, fresh)
+
+    def _smoothed_set(self, now_ns: int, grasps: m.GraspSet, clouds: m.HandObjectClouds):
+        """The grasp set as selection sees it: smoothed per grasp id, plus the remembered choice.
+
+        - Positions are low-passed per id in the palm frame (``pose_memory``): the refinement
+          moves each grasp by up to 2 cm a frame to explore, which would shake the standoff the
+          robot tracks and the cost (by ~0.04 on the home term); in the palm frame the filter
+          does not lag behind a moving hand. Rotations are taken as they come (the refinement
+          does not perturb them).
+        - Scores are low-passed per id (``score_memory``).
+        - The grasping service publishes its best 100 of a larger refined set, so the chosen
+          grasp can drop out of one message and come back in the next: it stays a candidate
+          for ``keep_missing_s`` after it was last seen, carried with the palm, re-checked like
+          any other.
+        """
+        w, cfg = self.weights, self.config
+        palm = pose_to_matrix(clouds.palm)
+        palm_inv = invert(palm)
+        poses = np.asarray(grasps.poses, dtype=np.float64)
+        raw = np.asarray(grasps.scores, dtype=np.float64)
+        ids = np.asarray(grasps.ids, dtype=np.int64)
+        local = palm_inv[None] @ poses
+        scores = raw.copy()
+        tracks = {}
+        for r, gid in enumerate(ids.tolist()):
+            old = self._tracks.get(gid)
+            if old is not None:
+                local[r, :3, 3] = cfg.pose_memory * old[0][:3, 3] + (1.0 - cfg.pose_memory) * local[r, :3, 3]
+                scores[r] = w.score_memory * old[1] + (1.0 - w.score_memory) * raw[r]
+            tracks[gid] = (local[r], scores[r], now_ns)
+        chosen = None if self.prev_key is None else self.prev_key[0]
+        if chosen is not None and chosen not in tracks and chosen in self._tracks:
+            old_local, old_score, seen_ns = self._tracks[chosen]
+            if now_ns - seen_ns <= cfg.keep_missing_s * 1e9:
+                tracks[chosen] = (old_local, old_score, seen_ns)
+                local = np.concatenate([local, old_local[None]])
+                scores = np.concatenate([scores, [old_score]])
+                ids = np.concatenate([ids, [chosen]])
+                self.metrics.count("kept_missing_grasp")
+        self._tracks = tracks  # only this set's ids (and a missing choice): bounded
+        return palm[None] @ local, scores, ids
 
     def _observation(self, now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q):
         standoff = None

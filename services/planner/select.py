@@ -30,20 +30,34 @@ the printed text cannot be taken literally:
   near-identical grasps trade places on the w_prev term alone; without the margin the chosen id
   changes several times a second while the hand is still. A turned object changes the cost by
   far more than the margin, so the robot still re-chooses (bench: switch_after_rotation).
+  Likewise the previous choice keeps its place while it loses no more than
+  ``clearance_hysteresis_m`` (5 mm) of either clearance (a new choice must keep them whole), and
+  the planner smooths each grasp id's score over frames (``score_memory``; the evaluator's score
+  of one grasp jumps by tenths from frame to frame), both so that noise alone does not switch.
 - Then, in cost order, the first candidate that passes every check is chosen:
-  1. IK of the standoff (hand frame). ``ik_mode="batched"``: one `solve_ik` call for all
-     candidates at once, seeded from the current configuration, and for grasps seen before from
-     their last solution (the paper named IK, done one grasp at a time with Trac-IK, its
-     bottleneck). ``ik_mode="paper"``: one `solve_ik_one` per candidate in cost order with a
-     per-call time limit, as Trac-IK was used — kept for the paper-profile baseline.
+  1. IK of the standoff (hand frame). ``ik_mode="batched"``: vectorised `solve_ik` calls over
+     the candidates in cost order, the cheapest ``ik_chunk`` (16) first and then batches 4x as
+     big only while none has passed (``ik_chunk=0``: all candidates in one call); never one by
+     one (the paper named IK, done grasp by grasp with Trac-IK, its bottleneck). Seeds: a grasp
+     id seen before starts from its last result, converged or not (anytime IK: ``ik_iters`` per
+     tick; after ``ik_fail_reseed`` failed ticks it restarts from a perturbed seed); a new one
+     from the nearest pose of a `SeedBank` of well-conditioned configurations (built by FK at
+     start-up, fed with solutions). ``ik_mode="paper"``: one `solve_ik_one` per candidate in
+     cost order with a per-call time limit, as Trac-IK was used: the paper-profile baseline.
+     Before any IK, open-gripper sample points at each standoff are checked against the hand
+     points (a k-d tree), a cheap necessary condition of the clearance below.
   2. The standoff configuration keeps ``standoff_clearance_m`` (5 cm) from every hand point
      (arm and hand collision spheres), and the gripper at the grasp pose does not touch the
      hand points (`gripper_collision`).
   3. A collision-free joint path from the current configuration to the standoff, with the
      standoff clearance along it: the straight line first, RRT-Connect only when the line is
      blocked (at most ``max_rrt_per_tick`` per tick, each with ``rrt_time_s``).
-  4. A collision-free Cartesian line from the standoff to the pushed grasp, IK'd at
-     ``line_step_m`` spacing, keeping the smaller ``line_clearance_m`` (1.5 cm) from the hand.
+  4. A collision-free Cartesian line from the standoff to the grasp, walked at ``line_step_m``
+     spacing, keeping the smaller ``line_clearance_m`` (1.5 cm) from the hand; then the push
+     beyond the grasp, as far as ``push_m`` while it keeps that clearance (ours: a full 5 cm
+     push drives the open fingertips into the fingers of a hand holding the object from
+     behind, which HandoverSim's judge fails as hand contact). Checks 3 and 4 run line first,
+     the cheaper one.
 - A candidate failing a check is skipped and counted in ``Selection.rejected`` by reason.
 """
 
@@ -70,6 +84,7 @@ class SelectionWeights:
     standoff_m: float = 0.10
     push_m: float = 0.05
     flip: bool = True
+    score_memory: float = 0.7
     switch_margin: float = 0.03
 
 
@@ -144,6 +159,7 @@ class Feasible:
     path: np.ndarray  # (K, 7) from the current configuration to the standoff
     path_kind: Literal["straight", "rrt"]
     line: np.ndarray  # (L, 7) standoff -> pushed grasp
+    pushed: np.ndarray | None = None  # (4, 4) where the line ends: the push shortened if needed
 
 
 @dataclass(frozen=True)
@@ -155,7 +171,8 @@ class CheckReport:
 
 
 class FeasibilityChecker(Protocol):
-    def check(self, cands: Candidates, order: np.ndarray) -> CheckReport: ...
+    def check(self, cands: Candidates, order: np.ndarray,
+              prev_key: tuple[int, bool] | None = None) -> CheckReport: ...
 
 
 @dataclass(frozen=True)
@@ -213,7 +230,7 @@ def select_grasp(grasps: np.ndarray, scores: np.ndarray, prev: np.ndarray | None
         i = int(order[0])
         feas, report = None, CheckReport(None, 0, 1, {})
     else:
-        report = checker.check(cands, order)
+        report = checker.check(cands, order, prev_key=prev_key)
         feas = report.feasible
         if feas is None:
             return Selection(None, None, False, None, None, None, None, None, None, None, None, None,
@@ -221,7 +238,8 @@ def select_grasp(grasps: np.ndarray, scores: np.ndarray, prev: np.ndarray | None
         i = feas.index
     return Selection(
         index=i, grasp_id=int(cands.ids[i]), flipped=bool(cands.flipped[i]), score=float(cands.score[i]),
-        cost=float(cost[i]), grasp=cands.grasp[i], standoff=cands.standoff[i], pushed=cands.pushed[i],
+        cost=float(cost[i]), grasp=cands.grasp[i], standoff=cands.standoff[i],
+        pushed=cands.pushed[i] if feas is None or feas.pushed is None else feas.pushed,
         q_standoff=None if feas is None else feas.q_standoff,
         path=None if feas is None else feas.path,
         path_kind=None if feas is None else feas.path_kind,
@@ -250,7 +268,8 @@ class CheckParams:
     ik_iters: int = 20
     ik_restarts: int = 0
     ik_fail_reseed: int = 3
-    ik_chunk: int = 64
+    ik_chunk: int = 16
+    clearance_hysteresis_m: float = 0.005
     use_table: bool = True
     table: tuple[float, float, float, float, float] = (-0.30, 1.00, -0.70, 0.70, 0.0)
     table_clearance_m: float = 0.02
@@ -416,15 +435,22 @@ class RobotChecker:
     def ik_batch(self, targets: np.ndarray, keys: list[tuple[int, bool]]) -> tuple[np.ndarray, np.ndarray]:
         from common.robot.ik import solve_ik
 
-        seeds = self.bank.nearest(targets)
-        seeds[np.isnan(seeds[:, 0])] = self.q
+        seeds = np.empty((len(targets), 7))
+        cold = []
         for r, k in enumerate(keys):
             s = self._seeds.get(k)
             if s is not None:
                 seeds[r] = s
-            elif self._fails.get(k, 0) >= self.p.ik_fail_reseed:
-                # stuck from its usual seeds for a few ticks: shake it out of the local minimum
-                seeds[r] = self.kin.limits.clip(seeds[r] + self._rng.normal(0.0, 0.4, 7))
+            else:
+                cold.append(r)
+        if cold:
+            near = self.bank.nearest(targets[cold])
+            near[np.isnan(near[:, 0])] = self.q
+            for r, s in zip(cold, near):
+                if self._fails.get(keys[r], 0) >= self.p.ik_fail_reseed:
+                    # stuck from its usual seed for a few ticks: shake it out of the local minimum
+                    s = self.kin.limits.clip(s + self._rng.normal(0.0, 0.4, 7))
+                seeds[r] = s
         t0 = time.perf_counter()
         res = solve_ik(self.kin, targets, seeds, frame="hand", pos_tol=self.p.ik_pos_tol_m,
                        rot_tol=self.p.ik_rot_tol_rad, max_iters=self.p.ik_iters,
@@ -465,7 +491,7 @@ class RobotChecker:
             return None
         return np.asarray(res.q, dtype=np.float64).reshape(7)
 
-    def joint_path(self, q_goal: np.ndarray, rrt_left: int) -> tuple[np.ndarray | None, str]:
+    def joint_path(self, q_goal: np.ndarray, rrt_left: int, slack: float = 0.0) -> tuple[np.ndarray | None, str]:
         """Straight line first; RRT-Connect if blocked and allowed. (path, kind) or (None, reason).
 
         The path keeps the standoff clearance from the hand, or, when the arm is already closer
@@ -473,7 +499,7 @@ class RobotChecker:
         """
         from common.robot import paths
 
-        need = self.p.standoff_clearance_m
+        need = self.p.standoff_clearance_m - slack
         if len(self.hand):
             need = max(0.0, min(need, float(self.clearance(self.q[None])[0]) - 0.005))
         checker = _Validity(self, need)
@@ -487,24 +513,32 @@ class RobotChecker:
             return None, "path_blocked"
         return np.asarray(res.path, dtype=np.float64), "rrt"
 
-    def grasp_line(self, standoff: np.ndarray, pushed: np.ndarray, q_standoff: np.ndarray) -> np.ndarray | None:
-        """Joint samples (L, 7) of the straight Cartesian line standoff -> pushed grasp; None if not.
+    def grasp_line(self, standoff: np.ndarray, grasp: np.ndarray, pushed: np.ndarray,
+                   q_standoff: np.ndarray, slack: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
+        """The straight Cartesian line standoff -> grasp -> pushed grasp, as far as it is clear.
 
-        Walked by resolved rate from the standoff solution (damped pseudo-inverse steps of at most
-        ``line_step_m``, two corrections each, on single-configuration pinocchio Jacobians): the
-        line is short and starts solved, so this is far cheaper than a batched IK of each sample,
-        and continuous by construction (no IK branch switch half way). Every sample must stay
-        within the joint limits, reach its pose, and keep ``line_clearance_m`` from the hand.
+        Returns (joint samples (L, 7), the pose the line ends at), or None. The part up to the
+        grasp pose must be reachable and keep ``line_clearance_m`` from the hand; the push beyond
+        it goes as far as ``push_m`` while it stays so (the paper pushes 5 cm "assuming that the
+        human will adapt"; a push that would put the fingertips into the hand stops short).
+
+        Walked by resolved rate from the standoff solution (damped pseudo-inverse steps of
+        ``line_step_m``, up to three corrections each, on single-configuration pinocchio
+        Jacobians): the line is short and starts solved, so this is far cheaper than a batched IK
+        of each sample, and continuous by construction (no IK branch switch half way).
         """
         kin, p = self.kin, self.p
-        length = float(np.linalg.norm(pushed[:3, 3] - standoff[:3, 3]))
-        n = max(2, int(np.ceil(length / p.line_step_m)) + 1)
+        a = standoff[:3, 3]
+        d_grasp = float(np.linalg.norm(grasp[:3, 3] - a))
+        d_end = float(np.linalg.norm(pushed[:3, 3] - a))
+        direction = (pushed[:3, 3] - a) / max(d_end, 1e-9)
+        dists = np.unique(np.concatenate([np.arange(p.line_step_m, d_end, p.line_step_m), [d_grasp, d_end]]))
+        k_grasp = int(np.searchsorted(dists, d_grasp - 1e-9))
         R_goal = standoff[:3, :3]
         q = np.array(q_standoff, dtype=np.float64)
         out = [q.copy()]
-        lam = 1e-4
-        for s in np.linspace(0.0, 1.0, n)[1:]:
-            target = standoff[:3, 3] + s * (pushed[:3, 3] - standoff[:3, 3])
+        for k, dist in enumerate(dists):
+            target = a + dist * direction
             for _ in range(3):
                 T = kin.fk(q, "hand")
                 e = np.empty(6)
@@ -514,17 +548,24 @@ class RobotChecker:
                 if np.linalg.norm(e[:3]) < p.ik_pos_tol_m and np.linalg.norm(e[3:]) < p.ik_rot_tol_rad:
                     break
                 J = kin.jacobian(q, "hand")
-                q = q + J.T @ np.linalg.solve(J @ J.T + lam * np.eye(6), e)
-            if not bool(kin.limits.within(q)):
-                return None
+                q = q + J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), e)
+            reached = np.linalg.norm(kin.fk(q, "hand")[:3, 3] - target) <= 2 * p.ik_pos_tol_m
+            if not (reached and bool(kin.limits.within(q))):
+                if k <= k_grasp:
+                    return None
+                break
             out.append(q.copy())
-        T = kin.fk(q, "hand")
-        if np.linalg.norm(T[:3, 3] - pushed[:3, 3]) > 2 * p.ik_pos_tol_m:
-            return None
         Q = np.stack(out)
-        if not bool(np.all(self.valid(Q, p.line_clearance_m))):
+        ok = self.valid(Q, p.line_clearance_m - slack)
+        # out[0] is the standoff and out[j + 1] is at dists[j]
+        if not bool(np.all(ok[:k_grasp + 2])):
             return None
-        return Q
+        last = k_grasp + 1
+        while last + 1 < len(Q) and ok[last + 1]:
+            last += 1
+        end = standoff.copy()
+        end[:3, 3] = a + (dists[last - 1] if last >= 1 else 0.0) * direction
+        return Q[:last + 1], end
 
     def gripper_clear(self, grasp: np.ndarray) -> bool:
         from common.robot.gripper import gripper_collision
@@ -535,7 +576,8 @@ class RobotChecker:
 
     # -- the checker --
 
-    def check(self, cands: Candidates, order: np.ndarray) -> CheckReport:
+    def check(self, cands: Candidates, order: np.ndarray,
+              prev_key: tuple[int, bool] | None = None) -> CheckReport:
         rejected: dict[str, int] = {}
 
         def reject(reason: str, n: int = 1) -> None:
@@ -555,9 +597,14 @@ class RobotChecker:
             order = order[far]
 
         n_ik_ok, checked, rrt_left = 0, 0, self.p.max_rrt_per_tick
-        chunk = self.p.ik_chunk if self.p.ik_chunk > 0 else max(1, len(order))
-        for c0 in range(0, len(order), chunk):
-            part = order[c0:c0 + chunk]
+        # IK in batches in cost order, growing 4x each time: the cheapest candidates usually pass,
+        # so the first small batch is often all a tick needs; the failures get bigger batches
+        bounds, size = [0], self.p.ik_chunk if self.p.ik_chunk > 0 else max(1, len(order))
+        while bounds[-1] < len(order):
+            bounds.append(min(len(order), bounds[-1] + size))
+            size *= 4
+        for c0, c1 in zip(bounds[:-1], bounds[1:]):
+            part = order[c0:c1]
             if self.p.ik_mode == "batched":
                 Q, ok = self.ik_batch(cands.standoff[part], [keys[i] for i in part])
                 n_ik_ok += int(ok.sum())
@@ -579,24 +626,28 @@ class RobotChecker:
                     n_ik_ok += 1
                     self._seeds[keys[i]] = q_s
                 checked += 1
-                if not bool(self.valid(q_s[None], self.p.standoff_clearance_m)[0]):
+                # the grasp chosen last tick keeps its place unless it loses more than the
+                # hysteresis off each clearance: hand-point noise alone must not flip it
+                slack = self.p.clearance_hysteresis_m if keys[i] == prev_key else 0.0
+                if not bool(self.valid(q_s[None], self.p.standoff_clearance_m - slack)[0]):
                     reject("standoff_clearance")
                     continue
                 if not self.gripper_clear(cands.grasp[i]):
                     reject("gripper_collision")
                     continue
-                line = self.grasp_line(cands.standoff[i], cands.pushed[i], q_s)
-                if line is None:
+                walked = self.grasp_line(cands.standoff[i], cands.grasp[i], cands.pushed[i], q_s, slack)
+                if walked is None:
                     reject("line_blocked")
                     continue
-                path, kind = self.joint_path(q_s, rrt_left)
+                line, pushed = walked
+                path, kind = self.joint_path(q_s, rrt_left, slack)
                 if kind == "rrt":
                     rrt_left -= 1
                 if path is None:
                     reject(kind)
                     continue
                 self._trim_seeds()
-                return CheckReport(Feasible(i, q_s, path, kind, line), n_ik_ok, checked, rejected)
+                return CheckReport(Feasible(i, q_s, path, kind, line, pushed), n_ik_ok, checked, rejected)
         self._trim_seeds()
         return CheckReport(None, n_ik_ok, checked, rejected)
 

@@ -108,7 +108,7 @@ class SkipChecker:
         self.refuse = set(refuse)
         self.seen = []
 
-    def check(self, cands, order):
+    def check(self, cands, order, prev_key=None):
         for i in order:
             k = cands.key(int(i))
             self.seen.append(k)
