@@ -307,13 +307,13 @@ def _build_magazine(s):
 def _build_hand_towel(s):
     # A hand towel laid out (0.50 x 0.30, 4 mm): six panels, each hinged in fold and twist; it
     # hangs almost straight down when held by one end.
-    _hinge_chain(s, "panel", 6, 0.50, 0.30, 0.004, stiffness=0.01, damping=0.004, twist=True)
+    _hinge_chain(s, "panel", 6, 0.50, 0.30, 0.004, stiffness=0.01, damping=0.01, twist=True)
 
 
 def _build_t_shirt(s):
     # A T-shirt folded in half lengthwise (0.56 x 0.24, 8 mm double layer), four torso panels
     # and the two stacked sleeves as a flap hinged to the shoulder panel.
-    seg = _hinge_chain(s, "torso", 4, 0.56, 0.24, 0.008, stiffness=0.015, damping=0.004, twist=True)
+    seg = _hinge_chain(s, "torso", 4, 0.56, 0.24, 0.008, stiffness=0.015, damping=0.01, twist=True)
     sleeve = s.body("sleeve", 0, (seg / 2, 0.12, 0), [((1, 0, 0), 0.01, 0.003, 150)])
     s.box("sleeve", (0.07, 0.06, 0.003), (seg / 2, 0.12 + 0.06, 0), body=sleeve)
 
