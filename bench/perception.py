@@ -5,8 +5,8 @@ without the zenoh transport, which bench/bus.py measures).
     .venv/bin/python bench/perception.py                         # synthetic frames (no sim needed)
     .venv/bin/python bench/perception.py --recording held_out.mcap   # sim episodes recorded with --truth
 
-Prints one JSON object. Per segmenter (the light and ResNet-50 FCNs, and the non-learned depth
-fallback): ``hand_iou`` (hand points, crop-level), ``hand_as_object`` (share of true hand points
+Prints one JSON object. Per segmenter (the light and ResNet-50 FCNs, the light one OR'd with the
+skeleton capsules (the service default), and the non-learned depth fallback): ``hand_iou`` (hand points, crop-level), ``hand_as_object`` (share of true hand points
 labelled object), ``object_kept`` (share of true object points published as object),
 ``fps_360p`` / ``fps_720p`` and ``p50_ms`` (360p). A network without a trained checkpoint is
 timed with random weights and its quality fields are null. Top-level fields repeat the
@@ -34,7 +34,7 @@ from common.geometry import matrix_to_pose  # noqa: E402
 from services.perception import synthetic as syn  # noqa: E402
 from services.perception.config import DEFAULT_MODEL, CropConfig  # noqa: E402
 from services.perception.pipeline import Extractor  # noqa: E402
-from services.perception.segment import DepthSegmenter, NetSegmenter  # noqa: E402
+from services.perception.segment import DepthSegmenter, NetSegmenter, UnionSegmenter  # noqa: E402
 
 HAND, OBJECT, ROBOT = 1, 2, 3
 
@@ -157,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
             path = tmp / f"{arch}_random.pt"
             save_checkpoint(path, HandSegNet(arch), 160, {"note": "random weights, timing only"})
         segmenters[arch] = (NetSegmenter(path, "cpu", threads=args.threads), trained)
+        if arch == "light":  # the service's default: the net's mask OR the skeleton capsules
+            segmenters["light+skeleton"] = (UnionSegmenter(segmenters[arch][0], DepthSegmenter()), trained)
     out: dict = {"source": source, "threads": args.threads, "cpu_count": os.cpu_count(), "segmenters": {}}
     for name, (seg, trained) in segmenters.items():
         ex = Extractor(seg, crop, robot_distance=robot_distance)
@@ -169,14 +171,14 @@ def main(argv: list[str] | None = None) -> int:
             row[f"fps_{res_name}"] = sp["fps"]
             row[f"p50_ms_{res_name}"] = sp["p50_ms"]
         row["p50_ms"] = row["p50_ms_360p"]
-        if torch.cuda.is_available() and name != "depth_fallback":
+        if torch.cuda.is_available() and name in ("light", "fpn_resnet50"):
             ckpt = args.light if name == "light" else args.resnet50
             if not Path(ckpt).is_file():
                 ckpt = tmp / f"{name}_random.pt"
             exc = Extractor(NetSegmenter(ckpt, "cuda"), crop, robot_distance=robot_distance)
             row["fps_720p_cuda"] = speed(exc, speed_frames["720p"], args.repeats)["fps"]
         out["segmenters"][name] = row
-    default = "light" if segmenters.get("light", (None, False))[1] else "depth_fallback"
+    default = "light+skeleton" if segmenters.get("light", (None, False))[1] else "depth_fallback"
     out["default_segmenter"] = default
     for k in ("hand_iou", "hand_as_object", "object_kept", "fps_360p", "fps_720p", "p50_ms"):
         out[k] = out["segmenters"][default][k]

@@ -36,6 +36,10 @@ class CropConfig(BaseModel):
         description="read the ROI every k-th pixel so that neither side exceeds this many (bounds the cost at 720p and above)",
     )
     palm_min_confidence: float = Field(default=0.3, ge=0.0, le=1.0)
+    min_z_base_m: float | None = Field(
+        default=0.02,
+        description="drop points below this height in base: the table the robot stands on (base z = 0 at its top); None keeps all",
+    )
 
 
 class SelfFilterConfig(BaseModel):
@@ -57,6 +61,10 @@ class NetConfig(BaseModel):
     device: str = Field(default="auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$")
     threshold: float = Field(default=0.5, gt=0.0, lt=1.0)
     threads: int = Field(default=1, ge=1, le=64, description="torch CPU threads")
+    union_skeleton: bool = Field(
+        default=True,
+        description="hand = net mask OR near the tracked skeleton (depth_seg radii): fewer hand points called object",
+    )
 
 
 class ColorConfig(BaseModel):
@@ -77,6 +85,7 @@ class DepthSegConfig(BaseModel):
     finger_radius_m: float = Field(default=0.045, gt=0.0, description="half a hand's width")
     palm_radius_m: float = Field(default=0.06, gt=0.0)
     forearm_m: float = Field(default=0.25, ge=0.0, description="extend the wrist-palm axis this far back (the forearm)")
+    forearm_radius_m: float = Field(default=0.08, gt=0.0, description="the forearm in a sleeve is thicker than a finger")
 
 
 class MatchConfig(BaseModel):

@@ -177,9 +177,12 @@ class Extractor:
         n_robot = 0
         sf = self.self_filter
         keep = np.ones(len(pts), dtype=bool)
+        if c.min_z_base_m is not None:
+            keep &= pts[:, 2] >= c.min_z_base_m
         if sf.enabled and robot_q is not None and self.robot_distance is not None and len(pts):
-            keep = self.robot_distance(np.asarray(robot_q, dtype=np.float64), pts) > sf.margin_m
-            n_robot = int((~keep).sum())
+            robot = self.robot_distance(np.asarray(robot_q, dtype=np.float64), pts) <= sf.margin_m
+            n_robot = int((robot & keep).sum())
+            keep &= ~robot
         hand = voxel_downsample(pts[is_hand & keep], c.voxel_m)
         obj = voxel_downsample(pts[~is_hand & keep], c.voxel_m)
         palm_base = T_base_cam @ palm_frame(kp, kp["palm"])

@@ -64,8 +64,12 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
     return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
 
 
-def skeleton_distance(points: np.ndarray, kp: dict[str, np.ndarray], forearm_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Distances of (..., 3) points to the palm and to the finger/forearm segments of the skeleton."""
+def skeleton_distance(points: np.ndarray, kp: dict[str, np.ndarray], forearm_m: float,
+                      forearm_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Distances of (..., 3) points to the palm and to the finger/forearm segments of the skeleton.
+
+    The forearm segment's distance is divided by ``forearm_scale`` (a thicker limb, often in a
+    sleeve: one radius test then serves fingers and forearm)."""
     palm = np.asarray(kp["palm"], dtype=np.float32)
     d_palm = np.linalg.norm(points - palm, axis=-1)
     d_seg = np.full(points.shape[:-1], np.inf, dtype=np.float32)
@@ -78,7 +82,7 @@ def skeleton_distance(points: np.ndarray, kp: dict[str, np.ndarray], forearm_m: 
         n = float(np.linalg.norm(axis))
         if n > 1e-6:
             elbow = w + axis / n * forearm_m
-            d_seg = np.minimum(d_seg, _segment_distance(points, w, elbow))
+            d_seg = np.minimum(d_seg, _segment_distance(points, w, elbow) / forearm_scale)
     return d_palm, d_seg
 
 
@@ -87,14 +91,16 @@ class DepthSegmenter(Segmenter):
 
     name = "depth"
 
-    def __init__(self, finger_radius_m: float = 0.045, palm_radius_m: float = 0.06, forearm_m: float = 0.25) -> None:
+    def __init__(self, finger_radius_m: float = 0.045, palm_radius_m: float = 0.06, forearm_m: float = 0.25,
+                 forearm_radius_m: float = 0.08) -> None:
         self.finger_radius_m = finger_radius_m
         self.palm_radius_m = palm_radius_m
         self.forearm_m = forearm_m
+        self.forearm_scale = forearm_radius_m / finger_radius_m
 
     def mask(self, inp: SegInput) -> np.ndarray:
         rows, cols, pts = _valid_points(inp)
-        d_palm, d_seg = skeleton_distance(pts, inp.keypoints, self.forearm_m)
+        d_palm, d_seg = skeleton_distance(pts, inp.keypoints, self.forearm_m, self.forearm_scale)
         out = np.zeros(inp.depth_m.shape, dtype=bool)
         out[rows, cols] = (d_palm <= self.palm_radius_m) | (d_seg <= self.finger_radius_m)
         return out
@@ -160,16 +166,32 @@ class NetSegmenter(Segmenter):
         return full > self.logit_threshold
 
 
+class UnionSegmenter(Segmenter):
+    """Hand where either segmenter says hand: the net's mask widened by the skeleton capsules.
+
+    A point wrongly called object is one the robot may try to grasp (a finger); a point wrongly
+    called hand only costs grasp candidates. The union trades the second for the first."""
+
+    def __init__(self, first: Segmenter, second: Segmenter) -> None:
+        self.first, self.second = first, second
+        self.name = f"{first.name}+{second.name}"
+
+    def mask(self, inp: SegInput) -> np.ndarray:
+        return self.first.mask(inp) | self.second.mask(inp)
+
+
 def make_segmenter(cfg) -> Segmenter:
     """The segmenter a `PerceptionConfig` asks for (``auto``: the net if its checkpoint exists)."""
     kind = cfg.segmenter
     if kind == "auto":
         kind = "net" if Path(cfg.net.checkpoint).is_file() else "depth"
+    d = cfg.depth_seg
+    depth = DepthSegmenter(d.finger_radius_m, d.palm_radius_m, d.forearm_m, d.forearm_radius_m)
     if kind == "net":
-        return NetSegmenter(cfg.net.checkpoint, cfg.net.device, cfg.net.threshold, cfg.net.threads)
+        net = NetSegmenter(cfg.net.checkpoint, cfg.net.device, cfg.net.threshold, cfg.net.threads)
+        return UnionSegmenter(net, depth) if cfg.net.union_skeleton else net
     if kind == "depth":
-        d = cfg.depth_seg
-        return DepthSegmenter(d.finger_radius_m, d.palm_radius_m, d.forearm_m)
+        return depth
     if kind == "color":
         c = cfg.color
         return ColorSegmenter((c.cr_min, c.cr_max), (c.cb_min, c.cb_max), c.y_min, forearm_m=cfg.depth_seg.forearm_m)

@@ -11,6 +11,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from common.errors import HandoverError
@@ -52,9 +53,44 @@ class TrainResult:
     steps: int = 0
 
 
-def _augment(rng: np.random.Generator, x, y):
+def _paste_distractors(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray) -> None:
+    """Draw 1-2 random shapes of random colour over the image and mark them not-hand (in place).
+
+    Bare-hand recordings never show a held object, so a network trained on them alone learns
+    "whatever is near the palm is hand". Pasted distractors near the centre (where the palm
+    is) are annotation-free negatives: things that look unlike the hand are background.
+    """
+    h, w = mask.shape
+    layer = np.zeros((h, w), np.uint8)
+    for _ in range(int(rng.integers(1, 3))):
+        c = (int(rng.normal(w / 2, w / 6)), int(rng.normal(h / 2, h / 6)))
+        a, b = int(rng.integers(6, w // 4)), int(rng.integers(4, h // 5))
+        if rng.random() < 0.5:
+            cv2.ellipse(layer, c, (a, b), float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        else:
+            pts = np.array(c) + rng.integers(-a, a + 1, (int(rng.integers(3, 6)), 2))
+            cv2.fillPoly(layer, [pts.astype(np.int32)], 1)
+    on = layer > 0
+    colour = rng.integers(0, 256, 3)
+    shade = rng.normal(0, 12, (h, w, 1))
+    img[on] = np.clip(colour + shade[on], 0, 255)
+    mask[on] = 0
+
+
+def _augment(rng: np.random.Generator, x, y, crop: int = 0, distractors: float = 0.0):
     import torch
 
+    if distractors > 0:
+        xs, ys = x.permute(0, 2, 3, 1).numpy().copy(), y[:, 0].numpy().copy()
+        for i in range(len(xs)):
+            if rng.random() < distractors:
+                _paste_distractors(rng, xs[i], ys[i])
+        x, y = torch.from_numpy(xs).permute(0, 3, 1, 2).contiguous(), torch.from_numpy(ys)[:, None]
+
+    if crop and crop < x.shape[-1]:
+        # a random window (the net is fully convolutional): cheaper steps, and shifted hands
+        oy, ox = rng.integers(0, x.shape[-2] - crop + 1), rng.integers(0, x.shape[-1] - crop + 1)
+        x, y = x[..., oy : oy + crop, ox : ox + crop], y[..., oy : oy + crop, ox : ox + crop]
     if rng.random() < 0.5:
         x, y = x.flip(-1), y.flip(-1)
     b = x.shape[0]
@@ -77,8 +113,17 @@ def train(
     threads: int = 1,
     progress: bool = True,
     log_every: int = 10,
+    crop: int = 0,
+    distractors: float = 0.0,
+    init: Path | None = None,
 ) -> TrainResult:
-    """Train a `HandSegNet` on ``data`` for ``steps`` batches; save to ``out`` (when given)."""
+    """Train a `HandSegNet` on ``data`` for ``steps`` batches; save to ``out`` (when given).
+
+    ``crop`` > 0 trains on random square windows of that side (a multiple of 32); evaluation
+    and the saved input size stay the dataset's full size. ``distractors`` is the share of
+    images that get pasted not-hand shapes (`_paste_distractors`). ``init`` fine-tunes a
+    checkpoint of the same architecture instead of starting from scratch.
+    """
     import torch
     import torch.nn.functional as F
     from tqdm import tqdm
@@ -98,6 +143,14 @@ def train(
     images = torch.from_numpy(data.images).permute(0, 3, 1, 2).contiguous()
     masks = torch.from_numpy(data.masks.astype(np.float32))[:, None]
     model = HandSegNet(arch).to(dev)
+    if init is not None:
+        from services.perception.net import load_checkpoint
+
+        start, meta = load_checkpoint(Path(init), "cpu")
+        if meta["arch"] != arch:
+            raise HandoverError(f"--init {init} is a {meta['arch']} model, not {arch}")
+        model.load_state_dict(start.state_dict())
+        model.to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     res = TrainResult()
@@ -106,7 +159,7 @@ def train(
     running = None
     for step in bar:
         idx = rng.choice(train_idx, size=min(batch, len(train_idx)), replace=len(train_idx) < batch)
-        x, y = _augment(rng, images[idx].float(), masks[idx])
+        x, y = _augment(rng, images[idx].float(), masks[idx], crop, distractors)
         x, y = x.to(dev), y.to(dev)
         model.train()
         logits = model(x)
@@ -130,7 +183,8 @@ def train(
         pred = predict(model, data.images[val_idx], dev)
         res.val = seg_metrics(pred, data.masks[val_idx])
     if out is not None:
-        info = {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "train_images": int(len(train_idx)),
+        info = {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "crop": crop, "threads": threads, "distractors": distractors,
+                "init": str(init) if init else None, "train_images": int(len(train_idx)),
                 "seconds": round(res.seconds, 1), "final_loss": float(np.mean(res.losses[-20:])),
                 "dataset": data.meta, "val": res.val.as_dict() if res.val else None}
         save_checkpoint(Path(out), model, int(data.images.shape[1]), info)

@@ -170,3 +170,31 @@ def test_the_pandas_own_gripper_is_removed_with_common_robot_sphere_model():
     assert (t == syn.ROBOT).sum() > 100  # the gripper is in the crop
     assert not (res.kept & (t == syn.ROBOT)).any()  # and none of it is published
     assert res.kept[t == syn.OBJECT].mean() > 0.9
+
+
+def test_points_below_the_table_top_are_dropped_and_union_widens_the_hand():
+    from services.perception.segment import UnionSegmenter
+
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene)
+    # camera 0.82 m above the table looking down: base z = 0.82 - camera z (the hand's back is at 0.8-0.85)
+    T = make_transform(rot_axis("x", np.pi), np.array([0.0, 0.0, 0.82]))
+    frame = frame.model_copy(update={"camera_pose": syn.matrix_to_pose(T)})
+    kept = Extractor(TruthSegmenter(lab), CropConfig(voxel_m=0.0, min_z_base_m=None)).process(frame, body)
+    cut = Extractor(TruthSegmenter(lab), CropConfig(voxel_m=0.0, min_z_base_m=0.02)).process(frame, body)
+    assert kept.object_points[:, 2].min() < 0.02 or kept.hand_points[:, 2].min() < 0.02
+    assert min(cut.object_points[:, 2].min(), cut.hand_points[:, 2].min()) >= 0.02
+    assert len(cut.object_points) + len(cut.hand_points) < len(kept.object_points) + len(kept.hand_points)
+
+    class Nothing(Segmenter):
+        name = "nothing"
+
+        def mask(self, inp):
+            return np.zeros(inp.depth_m.shape, bool)
+
+    union = UnionSegmenter(Nothing(), DepthSegmenter())
+    assert union.name == "nothing+depth"
+    frame, body, lab = syn.frame_messages(scene)
+    res = Extractor(union, CropConfig(voxel_m=0.0)).process(frame, body)
+    rows, cols = res.roi.to_image(res.pixels).T
+    assert res.is_hand[lab[rows, cols] == syn.HAND].mean() > 0.95
