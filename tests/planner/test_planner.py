@@ -162,3 +162,57 @@ def test_blocked_straight_line_needs_rrt(shared_checker):
     if path is not None:  # RRT-Connect may or may not get around within its limit
         assert kind == "rrt"
         assert np.all(chk.valid(path, chk.p.standoff_clearance_m))
+
+
+def test_push_stops_short_of_a_hand_behind_the_object(shared_checker):
+    chk = shared_checker
+    kin = chk.kin
+    q_home = np.asarray(kin.limits.q_home, float)
+    w = PlannerConfig().weights()
+    c = make_candidates(scene.grasp_poses()[:1], [0.9], None, w)
+    q_s, ok = chk.ik_batch(c.standoff[:1], [c.key(0)])
+    assert ok[0]
+    # far hand: the full 5 cm push
+    chk.update(q_home, scene.hand_points())
+    Q, end = chk.grasp_line(c.standoff[0], c.grasp[0], c.pushed[0], q_s[0])
+    np.testing.assert_allclose(end[:3, 3], c.pushed[0][:3, 3], atol=1e-9)
+    # a hand 4 cm beyond the fingertips at the grasp pose: the push stops short of it
+    a = c.grasp[0][:3, 2]
+    tip = c.grasp[0][:3, 3] + 0.1124 * a
+    rng = np.random.default_rng(1)
+    near = (tip + 0.04 * a + rng.uniform(-0.01, 0.01, (100, 3))).astype(np.float32)
+    chk.update(q_home, near)
+    Q, end = chk.grasp_line(c.standoff[0], c.grasp[0], c.pushed[0], q_s[0])
+    push = float(np.dot(end[:3, 3] - c.grasp[0][:3, 3], a))
+    assert -1e-9 <= push < 0.05 - 1e-3
+    assert np.all(chk.clearance(Q) >= chk.p.line_clearance_m)
+    # a palm across the fingertips at the grasp pose: even the grasp is too close, no line
+    g = c.grasp[0]
+    uv = rng.uniform(-0.06, 0.06, (300, 2))
+    plate = tip + uv[:, :1] * g[:3, 0] + uv[:, 1:] * g[:3, 1]
+    chk.update(q_home, plate.astype(np.float32))
+    assert chk.grasp_line(c.standoff[0], c.grasp[0], c.pushed[0], q_s[0]) is None
+
+
+def test_the_chosen_grasp_survives_a_gap_in_the_grasp_set(planner):
+    out, t = run(planner, 3)
+    chosen = out.selection.grasp_id
+    keep = [i for i in range(3) if i != chosen]
+    poses = scene.grasp_poses()[keep]
+
+    def tick_without(t):
+        gs = m.GraspSet(header=m.Header(stamp_ns=t), poses=np.ascontiguousarray(poses), scores=np.full(2, 0.8, np.float32),
+                        ids=np.array(keep, dtype=np.int64), widths=np.full(2, 0.05, np.float32))
+        return planner.tick(t, gs, scene.clouds(t), scene.robot_state(t, planner.q_home, planner.kin))
+
+    out = tick_without(t)
+    assert out.selection.grasp_id == chosen  # kept for keep_missing_s
+    out = tick_without(t + int(1.5e9))
+    assert out.selection.grasp_id in keep  # then let go
+
+
+def test_paper_mode_ik_one_at_a_time_finds_the_same_scene_feasible():
+    chk = RobotChecker(CheckParams(ik_mode="paper"))
+    planner = Planner(PlannerConfig(checks={"ik_mode": "paper"}), checker=chk)
+    out, _ = run(planner, 1)
+    assert out.selection.found and out.selection.n_ik_ok >= 1
