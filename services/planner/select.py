@@ -47,11 +47,13 @@ the printed text cannot be taken literally:
      Before any IK, open-gripper sample points at each standoff are checked against the hand
      points (a k-d tree), a cheap necessary condition of the clearance below.
   2. The standoff configuration keeps ``standoff_clearance_m`` (5 cm) from every hand point
-     (arm and hand collision spheres), and the gripper at the grasp pose does not touch the
-     hand points (`gripper_collision`).
+     (the arm and hand spheres of `common.robot.collision.SphereModel`), ``table_clearance_m``
+     from the table and is free of self-collision; the open gripper at the grasp pose does not
+     touch the hand points (`gripper_collision`).
   3. A collision-free joint path from the current configuration to the standoff, with the
-     standoff clearance along it: the straight line first, RRT-Connect only when the line is
-     blocked (at most ``max_rrt_per_tick`` per tick, each with ``rrt_time_s``).
+     standoff clearance along it (or, when the arm is already nearer the hand than that, never
+     nearer than it is): the straight line first, RRT-Connect (`common.robot.paths`) only when
+     the line is blocked (at most ``max_rrt_per_tick`` per tick, each within ``rrt_time_s``).
   4. A collision-free Cartesian line from the standoff to the grasp, walked at ``line_step_m``
      spacing, keeping the smaller ``line_clearance_m`` (1.5 cm) from the hand; then the push
      beyond the grasp, as far as ``push_m`` while it keeps that clearance (ours: a full 5 cm
