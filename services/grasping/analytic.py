@@ -47,6 +47,9 @@ class AnalyticParams:
     hand_margin: float = 0.01       # clearance (m) kept from every hand point
     approach_corridor: float = 0.10  # the straight approach from the standoff must be free too
     object_collision_tolerance: int = 2  # stray points (sensor noise) tolerated in the gripper
+    # Clearance (m) kept between the open gripper and object points: a partial view
+    # underestimates the object, mostly at its silhouette, where the fingers pass.
+    object_margin: float = 0.006
     min_points_in_region: int = 5
     robot_origin: tuple[float, float, float] = (0.0, 0.0, 0.4)
     prefer_robot_side: float = 1.0   # weight of "approach from the robot"
@@ -67,6 +70,7 @@ class Frame:
     centroid: np.ndarray     # (3,)
     preferred_approach: np.ndarray  # (3,) unit vector the approach axis z should align with
     raw: np.ndarray          # (M, 3) the observed object points only (what a learned model sees)
+    observed: np.ndarray     # (N,) bool: points[i] was seen (False: mirrored back-side guess)
 
 
 def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -127,7 +131,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def complete_back(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray,
-                  percentile: float = 95.0) -> tuple[np.ndarray, np.ndarray]:
+                  percentile: float = 99.5) -> tuple[np.ndarray, np.ndarray]:
     """The unseen back of the object, guessed by mirroring the visible points through the plane
     normal to the viewing direction at the depth of the deepest visible points (the silhouette
     of a convex object lies there). Conservative for collision checks, and it gives the
@@ -145,11 +149,12 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
                   params: AnalyticParams, rng: np.random.Generator) -> Frame:
     obj = np.asarray(object_points, np.float64).reshape(-1, 3)
     hand = _subsample(np.asarray(hand_points, np.float64).reshape(-1, 3), params.max_hand_points, rng)
-    raw = _subsample(obj, params.max_object_points, rng)
     obj = voxel_downsample(obj, params.voxel)
+    raw = _subsample(np.asarray(object_points, np.float64).reshape(-1, 3), params.max_object_points, rng)
     if params.viewpoint is None or len(raw) < 3:
-        pts = raw
+        pts = voxel_downsample(raw, params.voxel) if len(raw) >= 3 else raw
         normals = estimate_normals(pts, params.normal_k)
+        observed = np.ones(len(pts), bool)
     else:
         eye = np.asarray(params.viewpoint, float)
         # the visible surface faces the camera: that orients the normals of a partial cloud
@@ -158,11 +163,13 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         normals = estimate_normals(pts, params.normal_k)
         flip = np.einsum("ni,ni->n", normals, eye - pts) < 0
         normals[flip] *= -1
+        observed = np.ones(len(pts), bool)
         if params.complete_back:
             back, back_n = complete_back(pts, normals, eye)
             pts, normals = np.concatenate([pts, back]), np.concatenate([normals, back_n])
-    c = pts.mean(axis=0) if len(pts) else np.zeros(3)
-    return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), raw)
+            observed = np.r_[observed, np.zeros(len(back), bool)]
+    c = pts[observed].mean(axis=0) if len(pts) else np.zeros(3)
+    return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), raw, observed)
 
 
 # --- candidates --------------------------------------------------------------------------------
@@ -309,15 +316,20 @@ def score(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.n
     if not G or not len(frame.points):
         return np.zeros(G), np.zeros(G)
     local = _local(poses, frame.points)
-    inside = closing_mask(local, gr.MAX_WIDTH)           # (G, N)
-    hits = swept_gripper_mask(local, gr.MAX_WIDTH, 0.0, params.approach_corridor)
-    hits &= ~inside
+    inside_all = closing_mask(local, gr.MAX_WIDTH)       # (G, N)
+    hits = swept_gripper_mask(local, gr.MAX_WIDTH, params.object_margin, params.approach_corridor)
+    hits &= ~inside_all
     collide = hits.sum(axis=1) > params.object_collision_tolerance
+    # what the fingers hold must have been seen: mirrored points only block and widen
+    inside = inside_all & frame.observed[None, :]
     n_in = inside.sum(axis=1)
+    y_all = local[..., 1]
+    w_lo = np.where(inside_all, y_all, np.inf).min(axis=1)
+    w_hi = np.where(inside_all, y_all, -np.inf).max(axis=1)
     y = local[..., 1]
     ymin = np.where(inside, y, np.inf).min(axis=1)
     ymax = np.where(inside, y, -np.inf).max(axis=1)
-    width = np.where(n_in > 0, ymax - ymin, 0.0)
+    width = np.where(n_in > 0, w_hi - w_lo, 0.0)
     cnt = np.maximum(n_in, 1)
     xc = np.where(inside, local[..., 0], 0.0).sum(axis=1) / cnt
     zc = np.where(inside, local[..., 2], 0.0).sum(axis=1) / cnt
@@ -350,8 +362,8 @@ def object_gate(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tupl
         return np.zeros(G), np.zeros(G)
     local = _local(poses, frame.points)
     inside = closing_mask(local, gr.MAX_WIDTH)
-    hits = swept_gripper_mask(local, gr.MAX_WIDTH, 0.0, params.approach_corridor) & ~inside
-    n_in = inside.sum(axis=1)
+    hits = swept_gripper_mask(local, gr.MAX_WIDTH, params.object_margin, params.approach_corridor) & ~inside
+    n_in = (inside & frame.observed[None, :]).sum(axis=1)
     y = local[..., 1]
     ymin = np.where(inside, y, np.inf).min(axis=1)
     ymax = np.where(inside, y, -np.inf).max(axis=1)

@@ -308,6 +308,8 @@ class _Ctx:
 
 
 def _cloud_tensor(points: np.ndarray, rng: np.random.Generator, device) -> tuple[torch.Tensor, np.ndarray]:
+    if not len(points):
+        points = np.zeros((1, 3))
     idx = rng.choice(len(points), N_POINTS, replace=len(points) < N_POINTS)
     pts = points[idx]
     c = pts.mean(axis=0)

@@ -1,8 +1,9 @@
 """handover-grasping: object/hand clouds in, a temporally consistent, hand-free grasp set out.
 
 Subscribes perception/clouds (m.HandObjectClouds), publishes grasping/grasps (m.GraspSet: the best
-`publish_best` grasps of the refined set, best first, hand-frame poses in base, stable ids,
-header.source_stamp_ns copied from the clouds). The work is `services/grasping/pipeline.py`
+`publish_best` grasps of the refined set, hand-frame poses in base, stable ids, header.source_stamp_ns
+copied from the clouds). Order: by score smoothed over frames, except that the previous frame's
+best stays first while it is within keep_best_margin of the top (hysteresis against flicker). The work is `services/grasping/pipeline.py`
 (refinement of paper eq. 1 over the analytic or GraspNet sampler/evaluator); this file only
 wires it to the bus.
 

@@ -50,7 +50,9 @@ def test_service_publishes_grasps_and_counts_bad_clouds(bus, start_service):
     assert {g.header.source_stamp_ns for g in got} <= set(sources)
     last = got[-1]
     assert 0 < len(last.poses) <= 50
-    assert np.all(np.diff(last.scores) <= 0)
+    # best first: the first may be last frame's best, kept while within keep_best_margin of the top
+    assert np.all(np.diff(last.scores[1:]) <= 0)
+    assert last.scores[0] >= (1 - 0.3) * last.scores.max()
     assert len(set(last.ids.tolist())) == len(last.ids)
     R = last.poses[:, :3, :3]
     assert np.allclose(np.einsum("nji,njk->nik", R, R), np.eye(3), atol=1e-6)
@@ -65,19 +67,35 @@ def test_service_publishes_grasps_and_counts_bad_clouds(bus, start_service):
             return 0
         return msg.decode_errors.get("perception/clouds", 0) if name == "decode" else msg.counters.get(name, 0)
 
-    now = time.time_ns()
-    pub.put(_clouds(rng, now, now, obj=np.zeros((0, 3), np.float32)))
-    assert wait_for(lambda: counter("rejected_empty") >= 1, timeout=10), (metrics.latest(), svc.log())
-    huge = rng.uniform(-0.5, 0.5, (500, 3)).astype(np.float32) + OBJ.astype(np.float32)
-    pub.put(_clouds(rng, time.time_ns(), now, obj=huge))
-    assert wait_for(lambda: counter("rejected_huge") >= 1, timeout=10), (metrics.latest(), svc.log())
-    good = _clouds(rng, time.time_ns(), now)
-    nan_obj = good.object_points.copy()
-    nan_obj[10] = np.nan
-    bad = m.HandObjectClouds.model_construct(header=good.header, hand_points=good.hand_points,
-                                             object_points=nan_obj, palm=good.palm)
-    pub.put_bytes(codec.encode(bad))
-    assert wait_for(lambda: counter("decode") >= 1, timeout=10), (metrics.latest(), svc.log())
+    def until_counted(name, make):
+        # re-sent each half second: a busy service skips clouds that went stale meanwhile
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            make()
+            if wait_for(lambda: counter(name) >= 1, timeout=0.5):
+                return True
+        return False
+
+    def empty():
+        now = time.time_ns()
+        pub.put(_clouds(rng, now, now, obj=np.zeros((0, 3), np.float32)))
+
+    def huge():
+        now = time.time_ns()
+        pts = rng.uniform(-0.5, 0.5, (500, 3)).astype(np.float32) + OBJ.astype(np.float32)
+        pub.put(_clouds(rng, now, now, obj=pts))
+
+    def nan():
+        now = time.time_ns()
+        good = _clouds(rng, now, now)
+        nan_obj = good.object_points.copy()
+        nan_obj[10] = np.nan
+        bad = m.HandObjectClouds.model_construct(header=good.header, hand_points=good.hand_points,
+                                                 object_points=nan_obj, palm=good.palm)
+        pub.put_bytes(codec.encode(bad))
+
+    for name, make in (("rejected_empty", empty), ("rejected_huge", huge), ("decode", nan)):
+        assert until_counted(name, make), (name, metrics.latest(), svc.log())
     msg = metrics.latest()
     assert msg.counters["rejected"] >= 2
     assert svc.alive()
