@@ -11,6 +11,9 @@ tracking, rendering with depth noise, publishing) with nothing commanding the ro
 - rtf_720p / cores_720p: the same at 1280x720 (the paper's resolution);
 - rtf_deformable / cores_deformable: the hand towel (compliant panel chain) at 360p;
 - rtf_clutter / cores_clutter: the banana beside a bin of five objects at 360p;
+- rtf_truth / cores_truth: 360p with sim/truth on (a full-resolution segmentation pass per frame);
+- cpu_per_sim_s_*: CPU seconds per simulated second, the cost that does not depend on how
+  loaded the machine is (cores needed at rtf 1.0);
 - capacity_360p: sim seconds per wall second with pacing off (in-process World + renderer +
   depth noise, no bus): the headroom above real time.
 
@@ -83,6 +86,7 @@ def run_service(scenario: str, seconds: float, extra: list[str]) -> dict:
     wall = w1 - w0
     sim = (s1 - s0) * 1e-9
     return {"rtf": round(sim / wall, 3), "cores": round((c1 - c0) / wall, 3),
+            "cpu_per_sim_s": round((c1 - c0) / max(sim, 1e-9), 3),
             "camera_fps_sim": round((f1 - f0) / max(sim, 1e-9), 2)}
 
 
@@ -124,16 +128,18 @@ def main() -> int:
     secs = 5.0 if args.quick else args.seconds
     out: dict = {}
     r = run_service("systematic_banana_flat", secs, [])
-    out.update(rtf_360p=r["rtf"], cores_360p=r["cores"], camera_fps_sim_360p=r["camera_fps_sim"])
+    out.update(rtf_360p=r["rtf"], cores_360p=r["cores"], cpu_per_sim_s_360p=r["cpu_per_sim_s"],
+               camera_fps_sim_360p=r["camera_fps_sim"])
     if not args.quick:
-        r = run_service("systematic_banana_flat", secs, ["--resolution", "720p"])
-        out.update(rtf_720p=r["rtf"], cores_720p=r["cores"])
-        r = run_service("household_a_hand_towel", secs, [])
-        out.update(rtf_deformable=r["rtf"], cores_deformable=r["cores"])
-        r = run_service("clutter_banana", secs, [])
-        out.update(rtf_clutter=r["rtf"], cores_clutter=r["cores"])
+        for key, scenario, extra in (("720p", "systematic_banana_flat", ["--resolution", "720p"]),
+                                     ("deformable", "household_a_hand_towel", []),
+                                     ("clutter", "clutter_banana", []),
+                                     ("truth", "systematic_banana_flat", ["--truth"])):
+            r = run_service(scenario, secs, extra)
+            out.update({f"rtf_{key}": r["rtf"], f"cores_{key}": r["cores"], f"cpu_per_sim_s_{key}": r["cpu_per_sim_s"]})
     out["capacity_360p"] = capacity("systematic_banana_flat", 3.0 if args.quick else 5.0)
     out["cpu_count"] = os.cpu_count()
+    out["load_avg_1min"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))
     return 0
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from common.robot.ik import solve_ik
+from common.robot.ik import solve_ik, solve_ik_one
 from common.robot.kinematics import PandaKinematics
 from common.robot.limits import Q_HOME, V_MAX
 from services.sim.objects import GRASP_DEPTH
@@ -154,6 +154,10 @@ class OracleHandover:
 
     def _ik(self, T: np.ndarray, seed: np.ndarray) -> np.ndarray | None:
         res = solve_ik(self.kin, T[None], seed, frame="hand", rng=np.random.default_rng(0))
+        if bool(res.success[0]):
+            return res.q[0]
+        # the batched solver gives up quickly; the Trac-IK-like one keeps trying a while
+        res = solve_ik_one(self.kin, T, seed, frame="hand", time_limit=0.03, rng=np.random.default_rng(0))
         return res.q[0] if bool(res.success[0]) else None
 
     def _plan(self, G: np.ndarray, q: np.ndarray):

@@ -11,7 +11,8 @@ Layout (all in the robot ``base`` frame, which is MuJoCo's world frame):
   spans x in [-0.35, 0.80], y in [-0.70, 0.70]; the floor is 0.75 m below;
 - the giver stands at the table's far edge (+x) and presents objects in the handover zone,
   about 0.5-0.7 m in front of the robot and 0.3-0.5 m above the table; at rest the giver's hand
-  hangs beside the table edge (`GIVER_DEFAULTS`), so what it holds clears the table;
+  hangs beyond the table edge (`GIVER_REST_BACK_M` plus the object's size), so what it holds
+  starts clear of the table;
 - the camera (the paper's Azure Kinect) stands beside the robot on the -y side, about 0.9 m
   from the handover zone, looking at it (config: camera.position / camera.look_at);
 - clutter scenarios put a bin on a stand at `BIN_CENTER` (floor at `BIN_FLOOR_Z`), beside the
@@ -59,8 +60,13 @@ BIN_SIZE = (0.32, 0.26, 0.12)  # outer x, y, height
 BIN_FLOOR_Z = 0.22  # on a stand, so its contents sit 10-20 cm from the presented hand
 CAMERA_NAME = "kinect"
 # GiverParams the world sets unless a scenario's [giver] table says otherwise: the rest pose
-# 0.45 m behind the handover pose puts the hanging hand 0.2 m beyond the table edge.
-GIVER_DEFAULTS = {"rest_back_m": 0.45}
+# 0.45 m behind the handover pose puts the hanging hand 0.2 m beyond the table edge, plus the
+# object's largest size, so that whatever it holds (a towel laid out flat at the start) starts
+# clear of the table instead of inside it.
+GIVER_REST_BACK_M = 0.45
+OFFER_MIN_X = 0.45  # the robot's hand at home reaches x = 0.4
+OFFER_MIN_Z = 0.08
+OFFER_MAX_SHIFT = 0.2
 LABEL_BG, LABEL_HAND, LABEL_OBJECT, LABEL_ROBOT = 0, 1, 2, 3
 FLAG_DARK, FLAG_SHINY = 1, 2
 
@@ -184,16 +190,52 @@ class World:
     def _make_script(self, seed: int):
         """The giver's scripted motion from the scenario (its [giver] table passes through)."""
         sc = self.scenario
-        extra = dict(GIVER_DEFAULTS if self.object_spec is not None else {}, **sc.giver)
+        defaults = {}
+        if self.object_spec is not None:
+            defaults["rest_back_m"] = GIVER_REST_BACK_M + float(max(self.object_spec.extents))
+        extra = dict(defaults, **sc.giver)
         try:
             if self.object_spec is None:
                 return human_mod.BareHandScript(human_mod.BareHandParams(seed=seed, **extra))
-            return human_mod.GiverScript(human_mod.GiverParams(
-                grip=self.grip, hand_angle_deg=sc.hand_angle_deg,
-                rotate_on_robot_motion_deg=sc.rotate_deg or None, pull_back_and_reoffer=sc.pullback,
-                seed=seed, **extra))
+
+            def make(**more):
+                return human_mod.GiverScript(human_mod.GiverParams(
+                    grip=self.grip, hand_angle_deg=sc.hand_angle_deg,
+                    rotate_on_robot_motion_deg=sc.rotate_deg or None, pull_back_and_reoffer=sc.pullback,
+                    seed=seed, **dict(extra, **more)))
+
+            script = make()
+            if "handover_position" in sc.giver:
+                return script
+            # Keep what is offered clear of the robot waiting at home and above the table: a
+            # newspaper held by one end must not start the episode touching the robot's wrist
+            # (HandoverSim would count that as the robot taking it).
+            shift = self._offer_clearance(script)
+            if np.any(shift != 0):
+                base = np.asarray(human_mod.GiverParams().handover_position if "handover_position" not in extra
+                                  else extra["handover_position"], float)
+                script = make(handover_position=tuple(float(v) for v in base + shift))
+            return script
         except TypeError as exc:
             raise ConfigError(f"scenario {sc.name}: bad [giver] parameter ({exc})") from None
+
+    def _offer_clearance(self, script) -> np.ndarray:
+        """How far to move the handover pose so the object's box stays beyond OFFER_MIN_X and above
+        the table by OFFER_MIN_Z (capped at OFFER_MAX_SHIFT so the robot can still reach it)."""
+        half = np.asarray(self.object_spec.extents, float) / 2
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+        T = np.eye(4)
+        T[:3, :3] = script.R_handover
+        T[:3, 3] = script.handover_position
+        T = T @ self.grip_pose_for_script()
+        pts = corners @ T[:3, :3].T + T[:3, 3]
+        shift = np.zeros(3)
+        shift[0] = min(max(0.0, OFFER_MIN_X - pts[:, 0].min()), OFFER_MAX_SHIFT)
+        shift[2] = min(max(0.0, TABLE_TOP_Z + OFFER_MIN_Z - pts[:, 2].min()), OFFER_MAX_SHIFT)
+        return shift
+
+    def grip_pose_for_script(self) -> np.ndarray:
+        return np.asarray(human_mod.object_grip_pose(self.grip, self.object_spec, self.hand_params), float)
 
     def _build_spec(self) -> mujoco.MjSpec:
         spec = mujoco.MjSpec()
@@ -491,3 +533,41 @@ class World:
     def keypoints(self) -> dict[str, np.ndarray]:
         """Ground-truth wrist, palm, hand tip and thumb positions in base (body tracker input)."""
         return {name: self.data.site_xpos[sid].copy() for name, sid in self._keypoint_sites}
+
+
+def check_scenarios(names: list[str] | None = None, seeds: tuple[int, ...] = (0, 1), seconds: float = 4.0) -> list[str]:
+    """Run each scenario's world to `seconds` (past the presentation) with nothing commanding the
+    robot; returns what went wrong (physics blow-ups, objects fallen or taken, failure flags)."""
+    from services.sim.scenario import list_scenarios, load_scenario
+
+    problems = []
+    for name in names or list_scenarios():
+        for seed in seeds:
+            w = World(load_scenario(name), seed)
+            w.step_to(seconds)
+            why = []
+            if w.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+                why.append("physics unstable")
+            if w.judge.flags:
+                why.append(f"flags {w.judge.flags}")
+            if w.released:
+                why.append("released with nothing grasping")
+            if w.object_spec is not None and w.object_pose()[2, 3] < 0.1:
+                why.append("object below 0.1 m")
+            if why:
+                problems.append(f"{name} seed {seed}: {', '.join(why)}")
+    return problems
+
+
+if __name__ == "__main__":
+    import argparse
+    import sys
+
+    p = argparse.ArgumentParser(prog="python -m services.sim.world",
+                                description="Check that scenario worlds build and present their object cleanly.")
+    p.add_argument("--check", nargs="*", metavar="SCENARIO", help="scenarios to check (default: all)")
+    p.add_argument("--seeds", type=int, default=2, help="seeds 0..N-1 (default 2)")
+    args = p.parse_args()
+    found = check_scenarios(args.check or None, tuple(range(args.seeds)))
+    print("\n".join(found) if found else "all scenarios present their object cleanly")
+    sys.exit(1 if found else 0)

@@ -90,12 +90,12 @@ def test_jab_at_the_hand_is_a_hand_contact():
     w.step_to(3.0)
     kp = w.keypoints()
     along = kp["wrist"] - kp["palm"]
-    forearm = kp["wrist"] + 0.06 * along / np.linalg.norm(along)  # clear of the object
+    forearm = kp["wrist"] + 0.22 * along / np.linalg.norm(along)  # on the forearm, clear of the object
+    # aim the tcp at the giver's forearm, coming down from well above it
     target = np.eye(4)
-    # aim the tcp at the giver's forearm, coming down from above
     target[:3, :3] = np.diag([1.0, -1.0, -1.0])
     target[:3, 3] = forearm + [0.0, 0.0, 0.1034]
-    oracle = OracleHandover(w, standoff_m=0.15, target=target)
+    oracle = OracleHandover(w, standoff_m=0.12, target=target)
     end, oracle = run_episode(w, max_s=20.0, oracle=oracle)
     assert end is not None and "hand_contact" in end.flags, (end, oracle.phase)
     assert not end.success
@@ -116,3 +116,27 @@ def test_other_worlds_build_and_run(scenario):
     w = World(load_scenario(scenario), 0)
     w.step_to(1.0)
     assert np.isfinite(w.data.qpos).all()
+
+
+# The cases most likely to go wrong at the start: deformables, long objects held by one end
+# (they must not start in the table or touching the robot at home), clutter. The sweep over all
+# 49 scenarios and two seeds is `python -m services.sim.world --check` (about a minute).
+RISKY = ("household_a_hand_towel", "household_b_t_shirt", "household_a_newspaper", "household_b_magazine",
+         "household_b_small_pillow", "household_a_plate", "household_b_book", "household_b_letter",
+         "household_b_table_knife", "systematic_cereal_box_90", "clutter_mug", "bare_hand_clutter")
+
+
+def test_risky_scenarios_present_their_object_cleanly():
+    """Each reaches the handover pose with a stable world: no physics blow-up, the object still
+    in the giver's hand above the table, nothing touching the robot waiting at home."""
+    import mujoco
+
+    for name in RISKY:
+        w = World(load_scenario(name), 0)
+        while w.time < 2.3:
+            w.tick()
+        assert w.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0, name
+        assert w.judge.flags == [] and not w.released, (name, w.judge.flags)
+        assert w.presented, name
+        if w.object_spec is not None:
+            assert w.object_pose()[2, 3] > 0.1, name
