@@ -40,12 +40,15 @@ class Pipeline:
         self.procs = {}
         self.starts = {}
         self.sim = None
-        self.watch_file = cluster.workdir / "watch.jsonl"
+        # a folder per pipeline: tests sharing a cluster never read each other's files
+        self.dir = cluster.workdir / cell
+        self.dir.mkdir(parents=True, exist_ok=False)
+        self.watch_file = self.dir / "watch.jsonl"
         # on the realtime machine by default: robot state and commands are seen where they happen,
         # also while a link to the other machines is down
         self.watcher = cluster.python(watch_on, ["-m", "tests.distributed.watch", "--zenoh-config",
                                                  str(cluster.config(watch_on, "recorder")), "--cell", cell,
-                                                   "--out", str(self.watch_file)], "watch", ENV)
+                                                   "--out", str(self.watch_file)], f"{cell}/watch", ENV)
         self.own.append(self.watcher)
         if not wait(lambda: self.lines("ready"), 30):
             raise RuntimeError(f"watcher did not start:\n{self.watcher.log()}")
@@ -56,7 +59,7 @@ class Pipeline:
         n = self.starts[name] = self.starts.get(name, 0) + 1
         p = self.c.python(machine, ["-m", f"services.{name}.service", "--zenoh-config",
                                     str(self.c.config(machine, name)), "--cell", self.cell, "--sim-time"],
-                          f"{name}-{n}", ENV)
+                          f"{self.cell}/{name}-{n}", ENV)
         self.procs[name] = p
         self.own.append(p)
         return p
@@ -71,7 +74,7 @@ class Pipeline:
         self.sim = self.c.python("realtime", ["-m", "services.sim.service", "--zenoh-config",
                                               str(self.c.config("realtime", "sim")), "--cell", self.cell,
                                               "--scenario", scenario, "--seed", str(seed), "--episodes", "1",
-                                              "--rtf", RTF, *extra], "sim", ENV)
+                                              "--rtf", RTF, *extra], f"{self.cell}/sim", ENV)
         self.own.append(self.sim)
         return self.sim
 
@@ -125,7 +128,7 @@ class Pipeline:
 
     def logs(self, tail: int = 2500) -> str:
         parts = []
-        for p in self.c.procs:
+        for p in [*self.c.routers.values(), *self.own]:
             parts.append(f"--- {p.log_path.name}\n{p.log()[-tail:]}")
         return "\n".join(parts)
 

@@ -47,6 +47,12 @@ def _at_rest_after(pl: Pipeline, s0: int, s1: int) -> float:
     return (max(moving) - s0) * 1e-9 if moving else 0.0
 
 
+def _first_rest_after(pl: Pipeline, s0: int) -> float | None:
+    """Seconds from s0 until the arm first comes to rest (it may move again later)."""
+    rest = [x["s"] for x in pl.lines("state") if x["s"] >= s0 and x["dq"] < REST]
+    return (min(rest) - s0) * 1e-9 if rest else None
+
+
 def _no_limit_violated(pl: Pipeline) -> None:
     assert all(x["ok"] for x in pl.lines("cmd")), "a joint command broke a Franka limit"
     assert all(x["ok"] for x in pl.lines("state")), "the arm left its position or velocity limits"
@@ -85,7 +91,7 @@ def test_sigkill_mid_approach_arm_rests_then_handover_completes(cluster, pipelin
     pl.start(victim)
     end = pl.wait_end(TIMEOUT_S)
     print(json.dumps({"figure": f"SIGKILL {victim} mid-approach", "speed_at_kill": round(_speed_before(pl, s0), 4),
-                      "at_rest_after_s": round(rest_s, 3),
+                      "first_at_rest_after_s": _first_rest_after(pl, s0), "at_rest_for_good_after_s": round(rest_s, 3),
                       "handover_after_restart": bool(end and end["success"]),
                       "time_to_handover_s": end and end["time_s"]}))
     _no_limit_violated(pl)
@@ -110,7 +116,8 @@ def test_planning_realtime_link_down_2s_mid_approach_stops_then_recovers(cluster
     stopped = [x for x in pl.lines("control") if x["s"] >= s0 and x["state"] in ("stopping", "stopped")]
     end = pl.wait_end(TIMEOUT_S)
     print(json.dumps({"figure": "planning-realtime link down 2 s mid-approach",
-                      "speed_at_cut": round(_speed_before(pl, s0), 4), "at_rest_after_s": round(rest_s, 3), "sim_s_observed_down": round((s1 - s0) * 1e-9, 3),
+                      "speed_at_cut": round(_speed_before(pl, s0), 4), "first_at_rest_after_s": _first_rest_after(pl, s0),
+                      "at_rest_for_good_after_s": round(rest_s, 3), "sim_s_observed_down": round((s1 - s0) * 1e-9, 3),
                       "handover_after_recovery": bool(end and end["success"])}))
     _no_limit_violated(pl)
     assert stopped, "control never reported stopping while the planner was cut off"
@@ -146,7 +153,7 @@ def test_malformed_flood_on_every_key_no_crash_no_motion_all_counted(cluster, pi
                 "--cell", pl.cell, "--count", str(FLOOD)]
         for k in keys:
             args += ["--key", k]
-        floods.append(cluster.python(machine, args, f"flood-{identity}"))
+        floods.append(cluster.python(machine, args, f"{pl.cell}/flood-{identity}"))
     for f in floods:
         assert f.proc.wait(300) == 0, f.log()
     time.sleep(3.0)  # a metrics period and more

@@ -50,8 +50,9 @@ def main(argv: list[str] | None = None) -> int:
 
     def on_state(s: m.RobotState) -> None:
         q, dq = np.asarray(s.q), np.asarray(s.dq)
-        out("state", s=s.header.stamp_ns, dq=float(np.max(np.abs(dq))),
-            ok=bool(np.all(q >= Q_MIN - TOL) and np.all(q <= Q_MAX + TOL) and np.all(np.abs(dq) <= V_MAX + 1e-3)))
+        ok = bool(np.all(q >= Q_MIN - TOL) and np.all(q <= Q_MAX + TOL) and np.all(np.abs(dq) <= V_MAX + 1e-3))
+        extra = {} if ok else {"q": q.tolist(), "dq_all": dq.tolist()}  # what exactly was out of bounds
+        out("state", s=s.header.stamp_ns, dq=float(np.max(np.abs(dq))), ok=ok, **extra)
 
     def on_cmd(c: m.JointCommand) -> None:
         q, dq, ddq = np.asarray(c.q), np.asarray(c.dq), np.asarray(c.ddq)
