@@ -24,8 +24,10 @@ Scenes are SYNTHETIC (said in the output as "scenes": "synthetic"): a box or cyl
 (4-20 cm) in the handover zone 0.5-0.7 m in front of the robot at 0.3-0.5 m height, tilted 0, 45
 or 90 degrees, held by a point-cloud hand (palm and four fingers) from below, from the side or at
 one end, on the human's side; surface points with 2 mm noise. Grasps come from the project's
-grasping pipeline (services/grasping: analytic sampler + Metropolis-Hastings refinement, 100
-grasps kept), as the planner would receive them.
+grasping pipeline at its service defaults (services/grasping: analytic sampler +
+Metropolis-Hastings refinement, best 100 published), as the planner would receive them; for
+the tick-time scenes a set with fewer than 100 is filled to 100 with perturbed copies (+-2 cm,
++-10 degrees about z) so that every timed tick has 200 candidates after flips.
 
     nice -n 10 .venv/bin/python bench/planner.py --scenes 40
 """
@@ -156,17 +158,31 @@ class GraspSource:
         self.pipe = pipeline_from_config(GraspingConfig(seed=seed))
         self.n = publish
 
-    def grasps(self, clouds: m.HandObjectClouds, stamp_ns: int) -> m.GraspSet:
+    def grasps(self, clouds: m.HandObjectClouds, stamp_ns: int, top_up: bool = False) -> m.GraspSet:
+        """The published set; with top_up, filled to `n` with perturbed copies (for tick timing)."""
         from common.geometry import pose_to_matrix
 
         res = self.pipe.process(np.asarray(clouds.object_points, np.float64), np.asarray(clouds.hand_points, np.float64),
                                 pose_to_matrix(clouds.palm))
         st = res.state
         k = min(self.n, len(st))
+        poses, scores = st.poses[:k].astype(np.float64), st.scores[:k].astype(np.float32)
+        ids, widths = st.ids[:k].astype(np.int64), st.widths[:k].astype(np.float32)
+        if top_up and 0 < k < self.n:
+            # like the refinement's own perturbations: +-2 cm, and +-10 degrees about z
+            rng = np.random.default_rng(int(stamp_ns) % (1 << 32))
+            pick = rng.integers(0, k, self.n - k)
+            extra = poses[pick].copy()
+            extra[:, :3, 3] += rng.uniform(-0.02, 0.02, (len(pick), 3))
+            for e, a in zip(extra, rng.uniform(-0.17, 0.17, len(pick))):
+                e[:3, :3] = e[:3, :3] @ rot_axis("z", a)
+            poses = np.concatenate([poses, extra])
+            scores = np.concatenate([scores, 0.9 * scores[pick]]).astype(np.float32)
+            ids = np.concatenate([ids, 1_000_000 + np.arange(len(pick))])
+            widths = np.concatenate([widths, widths[pick]])
         return m.GraspSet(
-            header=m.Header(stamp_ns=stamp_ns), poses=np.ascontiguousarray(st.poses[:k], np.float64),
-            scores=st.scores[:k].astype(np.float32), ids=st.ids[:k].astype(np.int64),
-            widths=st.widths[:k].astype(np.float32),
+            header=m.Header(stamp_ns=stamp_ns), poses=np.ascontiguousarray(poses), scores=scores,
+            ids=ids.astype(np.int64), widths=widths.astype(np.float32),
         )
 
 
@@ -225,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         # a few frames so the refined set has settled, as in the running system
         for k in range(4):
             cl = scene.clouds(k / FPS, t_ns)
-            gs = src.grasps(cl, t_ns)
+            gs = src.grasps(cl, t_ns, top_up=True)
             t_ns += 66 * MS
         if not len(gs.poses):
             continue
