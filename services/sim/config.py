@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.service import ServiceConfig
 
@@ -107,7 +107,10 @@ class JudgeConfig(_Sub):
 class SimConfig(ServiceConfig):
     """`handover-sim`: the MuJoCo cell (camera, person, Franka) on the bus."""
 
-    rate_hz: float = Field(default=500.0, gt=0, description="control ticks per wall second (physics runs in between)")
+    rate_hz: float = Field(
+        default=250.0, gt=0, le=1000,
+        description="control ticks per sim second (driver, giver, judge; physics steps in between). 250 Hz matches "
+        "robot/state (control ticks once per state); 500 costs ~0.03 core more")
     scenario: str = Field(default="systematic_banana_flat", description="scenario name (--list) or TOML path")
     seed: int = Field(default=0, ge=0)
     object: str | None = Field(default=None, description="object name or mesh path overriding the scenario's")
@@ -123,3 +126,11 @@ class SimConfig(ServiceConfig):
     body: BodyTrackingConfig = Field(default_factory=BodyTrackingConfig)
     driver: DriverConfig = Field(default_factory=DriverConfig)
     judge: JudgeConfig = Field(default_factory=JudgeConfig)
+
+    @model_validator(mode="after")
+    def _rates_fit_the_tick(self) -> "SimConfig":
+        for name, hz in (("clock_hz", self.clock_hz), ("driver.state_hz", self.driver.state_hz)):
+            if hz > self.rate_hz + 1e-9:
+                raise ValueError(f"{name} = {hz} is above rate_hz = {self.rate_hz}: messages go out once per "
+                                 "control tick at most; raise rate_hz too")
+        return self

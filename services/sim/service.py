@@ -14,8 +14,8 @@ Publishes: clock, robot/state (250 Hz; control ticks once per state), camera/rgb
 with the tracker's latency), sim/episode (start, presented, released, end), sim/truth (only with
 --truth), metrics/sim. Consumes: robot/command (JointCommand), robot/gripper (GripperCommand).
 
-Loop: the common.service skeleton calls `step()` once per control tick (rate_hz, 500 Hz of sim
-time). Its clock here is the sim's own (`WorldClock`): `now_ns` is sim time and `sleep_until`
+Loop: the common.service skeleton calls `step()` once per control tick (rate_hz, 250 Hz of sim
+time, one robot/state each: control ticks once per state). Its clock here is the sim's own (`WorldClock`): `now_ns` is sim time and `sleep_until`
 waits the wall time that the requested real-time factor gives that sim time, so the skeleton's
 `Rate` paces the sim and its metrics carry sim stamps. Rendering runs in a thread of its own
 (MuJoCo releases the GIL while llvmpipe rasterises), so the physics and robot/state keep their
@@ -69,7 +69,7 @@ class WorldClock(Clock):
         self.t_ns = 0
         self._anchor_wall = time.monotonic()
         self._anchor_sim = 0
-        self._samples: collections.deque[tuple[float, int]] = collections.deque(maxlen=256)
+        self._samples: collections.deque[tuple[float, int]] = collections.deque(maxlen=1000)  # ~2 s
         self.reanchors = 0
 
     def now_ns(self) -> int:
@@ -79,10 +79,10 @@ class WorldClock(Clock):
         self.t_ns = t_ns
         now = time.monotonic()
         self._samples.append((now, t_ns))
-        # Far behind schedule (a stall, a slow machine): do not sprint to catch up, as that
-        # would run faster than the requested factor; start pacing again from here.
+        # Behind schedule (a stall, a slow machine): catch up at most 20 ms, more would run
+        # visibly faster than the requested factor; start pacing again from here.
         due = self._anchor_wall + (t_ns - self._anchor_sim) / NS / self.rtf
-        if now - due > 0.05:
+        if now - due > 0.02:
             self._anchor_wall, self._anchor_sim = now, t_ns
             self.reanchors += 1
 
@@ -178,6 +178,8 @@ class SimService(Service):
     def __init__(self, config: SimConfig, bus: Bus, clock: Clock):
         super().__init__(config, bus, clock)
         self.cfg: SimConfig = config
+        if config.sim_time:
+            log.warning("--sim-time ignored: the sim is the clock")
         self.clock = WorldClock(config.rtf)
         self.episode_index = 0
         self.time_offset_ns = 0

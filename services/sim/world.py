@@ -20,7 +20,7 @@ Layout (all in the robot ``base`` frame, which is MuJoCo's world frame):
   so their points fall inside the perception's 20 cm crop around the palm.
 
 Physics: 1 ms steps (implicitfast integrator, elliptic friction cones: the pads must hold thin
-objects), control ticks of `control_dt` (2 ms) between which the giver's mocap pose, the weld
+objects), control ticks of `control_dt` (4 ms, 250 Hz) between which the giver's mocap pose, the weld
 and the driver's setpoints are updated and the judge looks at the contacts. The giver holds the
 object with a weld equality between ``human_palm`` and the object, switched off at release.
 
@@ -99,7 +99,7 @@ class World:
         object_override: str | None = None,
         object_mass: float = 0.2,
         timestep: float = 0.001,
-        control_dt: float = 0.002,
+        control_dt: float = 0.004,
         camera: CameraConfig | None = None,
         driver: DriverConfig | None = None,
         judge: JudgeConfig | None = None,

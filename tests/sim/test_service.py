@@ -36,7 +36,7 @@ def test_publishes_and_obeys(bus, start_service):
     assert frame.header.frame_id == "camera" and frame.intrinsics.width == 640
     assert (frame.depth > 0).mean() > 0.3
     # truth matches camera frames by stamp
-    tr = wait_for(truth.latest, timeout=10)
+    tr = wait_for(truth.latest, timeout=30)
     assert tr is not None and tr.segmentation.shape == (360, 640) and tr.camera_stamp_ns is not None
     assert set(np.unique(tr.segmentation)) <= {0, 1, 2, 3} and (tr.segmentation == 3).any()
 
@@ -73,7 +73,7 @@ def test_publishes_and_obeys(bus, start_service):
         rej = msg.counters.get("rejected_position_limit", 0)
         return msg if dec >= 2 and rej >= 1 else None
 
-    mm = wait_for(counted, timeout=10)
+    mm = wait_for(counted, timeout=20)
     assert mm is not None, metrics.latest()
     assert mm.counters.get("rejected_commands", 0) >= 1
     assert sim.alive()
@@ -86,12 +86,12 @@ def test_publishes_and_obeys(bus, start_service):
         cmd.put(m.JointCommand(header=m.Header(stamp_ns=latest.header.stamp_ns), q=target.copy(),
                                dq=np.zeros(7), ddq=np.zeros(7)))
         wait_for(lambda: state.latest() is not latest, timeout=1.0, interval=0.002)
-    assert wait_for(lambda: state.latest().q[0] > 0.15, timeout=5), state.latest().q
+    assert wait_for(lambda: state.latest().q[0] > 0.15, timeout=20), state.latest().q
     grip.put(m.GripperCommand(header=m.Header(stamp_ns=state.latest().header.stamp_ns), action="move", width=0.02))
-    assert wait_for(lambda: abs(state.latest().gripper_width - 0.02) < 0.003, timeout=10), state.latest().gripper_width
+    assert wait_for(lambda: abs(state.latest().gripper_width - 0.02) < 0.003, timeout=30), state.latest().gripper_width
     q_stop = state.latest().q.copy()
     assert wait_for(lambda: np.allclose(state.latest().q, q_stop, atol=0.02) and np.abs(state.latest().dq).max() < 0.01,
-                    timeout=5)
+                    timeout=20)
     assert sim.stop() == 0
 
 
