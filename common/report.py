@@ -20,7 +20,8 @@ from common import messages as m
 from common.geometry import invert, pose_to_matrix
 from common.recording import read_messages
 
-WAITING_STATES = {"", "wait", "waiting", "home", "wait_home", "idle", "track_object"}
+# States in which no grasp is chosen yet (planner/task.py names them).
+WAITING_STATES = {"", "wait", "waiting", "home", "wait_home", "idle", "track_object", "hold_stale", "pause"}
 
 
 def _load(path: Path) -> dict[str, list[tuple[int, m.Message]]]:
