@@ -29,6 +29,8 @@ RESOLUTIONS: dict[str, tuple[int, int]] = {"360p": (640, 360), "720p": (1280, 72
 class CameraConfig(_Sub):
     """The external RGB-D camera (the paper's Azure Kinect), in the robot base frame."""
 
+    enabled: bool = Field(default=True, description="false: no rendering and no camera/rgbd (tests and benches "
+                          "of control or planning that need no images); body tracking still runs")
     resolution: Literal["360p", "720p"] = Field(default="360p", description="640x360 or 1280x720 (the paper's)")
     fps: float = Field(default=15.0, gt=0, le=30, description="frame rate (Kinect WFOV unbinned: 15)")
     # Azure Kinect colour camera, 16:9 modes: 90 x 59 degrees field of view.

@@ -43,6 +43,7 @@ import numpy as np  # noqa: E402
 from common import messages as m  # noqa: E402
 from common.bus import Bus  # noqa: E402
 from common.clock import Clock  # noqa: E402
+from common.errors import ConfigError  # noqa: E402
 from common.service import Service, build_arg_parser, run_service  # noqa: E402
 from services.sim.body import BodyTrackerSim  # noqa: E402
 from services.sim.camera import CameraRenderer, DepthBias, NoiseBank, intrinsics_from_fovy, kinect_depth  # noqa: E402
@@ -155,8 +156,15 @@ class RenderWorker:
                     _, world, width, height = item
                     if self.renderer is not None:
                         self.renderer.close()
-                    self.renderer = CameraRenderer(world.model, "kinect", width, height,
-                                                   world.label_of_geom, world.flags_of_geom)
+                    try:
+                        self.renderer = CameraRenderer(world.model, "kinect", width, height,
+                                                       world.label_of_geom, world.flags_of_geom)
+                    except Exception as exc:  # no GL: say what to install or set
+                        raise ConfigError(
+                            f"offscreen rendering failed ({exc}); the sim renders with MUJOCO_GL=egl "
+                            f"(now {os.environ.get('MUJOCO_GL')!r}): install Mesa's EGL (libegl1, libgl1-mesa-dri) "
+                            "or set MUJOCO_GL=osmesa, or run without images: --set camera.enabled=false"
+                        ) from None
                     self._ready.set()
                     continue
                 self.sink(self.renderer, item[1])
@@ -201,12 +209,13 @@ class SimService(Service):
         w, h = self.cfg.camera.size
         self.width, self.height = w, h
         self.intrinsics = intrinsics_from_fovy(w, h, self.cfg.camera.fovy_deg)
-        self.render = RenderWorker(self._finish_frame)
+        self.render = RenderWorker(self._finish_frame) if self.cfg.camera.enabled else None
         self._start_episode()
 
     def teardown(self) -> None:
-        self.render.wait_idle(5.0)
-        self.render.close()
+        if self.render is not None:
+            self.render.wait_idle(5.0)
+            self.render.close()
         log.info("stopped after %d episode(s); %s", self.episode_index, self.metrics.counters)
 
     # --- episodes ----------------------------------------------------------------------------
@@ -214,7 +223,8 @@ class SimService(Service):
         cfg = self.cfg
         seed = cfg.seed + self.episode_index
         # the last frame of the previous episode must not meet this episode's noise and pose
-        self.render.wait_idle()
+        if self.render is not None:
+            self.render.wait_idle()
         if self.world is not None:
             self.time_offset_ns = self.sim_ns() + int(self.world.control_dt * NS)
         self.world = World(
@@ -229,7 +239,8 @@ class SimService(Service):
         self.tracker = BodyTrackerSim(cfg.body, np.random.default_rng(rng.integers(1 << 62)))
         self.camera_pose = self.world.camera_pose()
         self.camera_pose_msg = matrix_to_pose(self.camera_pose)
-        self.render.set_world(self.world, self.width, self.height)
+        if self.render is not None:
+            self.render.set_world(self.world, self.width, self.height)
         self.frame_period = 1.0 / cfg.camera.fps
         self.next_frame = 0.0
         self.state_period = 1.0 / cfg.driver.state_hz
@@ -281,7 +292,7 @@ class SimService(Service):
 
     # --- one control tick --------------------------------------------------------------------
     def step(self) -> None:
-        if self.render.error is not None:
+        if self.render is not None and self.render.error is not None:
             raise self.render.error
         w = self.world
         self._take_commands(w)
@@ -302,7 +313,7 @@ class SimService(Service):
             self.tracker.capture(t, w.keypoints(), self.camera_pose, self.intrinsics)
         for obs in self.tracker.ready(t):
             self._publish_body(obs)
-        if t + 1e-9 >= self.next_frame:
+        if self.render is not None and t + 1e-9 >= self.next_frame:
             self.next_frame += self.frame_period
             self._capture_frame(w)
         if self._end_at is not None and t >= self._end_at:

@@ -105,3 +105,14 @@ def test_runs_n_episodes_then_exits(bus, start_service):
     ends = [e for e in evs if e.event == "end"]
     assert [e.seed for e in evs if e.event == "start"] == [10, 11]
     assert len(ends) == 2 and all(e.flags == ["timeout"] and e.success is False for e in ends)
+
+
+def test_runs_without_the_camera(bus, start_service):
+    state = bus.subscribe("robot/state", m.RobotState, queue=1)
+    body = bus.subscribe("camera/body", m.BodyFrame, queue=10)
+    rgbd = bus.subscribe("camera/rgbd", m.RgbdFrame, queue=1)
+    sim = start_service("services.sim.service", "--scenario", "systematic_mayo_bottle_flat",
+                        "--set", "camera.enabled=false", "--set", "body.latency_s=0.05")
+    assert wait_for(lambda: state.received > 50 and body.received > 3, timeout=60), sim.log()
+    assert rgbd.received == 0
+    assert sim.stop() == 0
