@@ -28,7 +28,7 @@ import zenoh
 
 from common import codec
 from common.errors import ConfigError, DecodeError
-from common.keys import Keys
+from common.keys import DEFAULT_QOS, QOS, Keys
 from common.messages import Message
 
 log = logging.getLogger(__name__)
@@ -172,13 +172,17 @@ class Subscription(Generic[M]):
 
 
 class Publisher(Generic[M]):
-    def __init__(self, session: zenoh.Session, key: str, cls: type[M], express: bool):
+    """Typed publisher with the key's quality of service from `common.keys.QOS`."""
+
+    def __init__(self, session: zenoh.Session, key: str, cls: type[M], express: bool, suffix: str = ""):
         self.key = key
         self.cls = cls
         self.sent = 0
+        priority, congestion = QOS.get(suffix, DEFAULT_QOS)
         self._pub = session.declare_publisher(
             key,
-            congestion_control=zenoh.CongestionControl.DROP,
+            priority=getattr(zenoh.Priority, priority),
+            congestion_control=getattr(zenoh.CongestionControl, congestion),
             express=express,
         )
 
@@ -243,7 +247,7 @@ class Bus:
         return sub
 
     def publisher(self, suffix: str, cls: type[M], express: bool = True) -> Publisher[M]:
-        pub: Publisher[M] = Publisher(self.session, self.keys.key(suffix), cls, express)
+        pub: Publisher[M] = Publisher(self.session, self.keys.key(suffix), cls, express, suffix)
         self.publishers.append(pub)
         return pub
 

@@ -37,6 +37,26 @@ HEALTH_PREFIX = "health/"
 ACTUATING = ("planner/command", "robot/command", "robot/gripper", "control/estop")
 
 
+# Quality of service per key suffix: (priority, congestion control), zenoh's names.
+# Rare messages that must not be lost (episode events, status, estop) block briefly rather than
+# drop; the control loop's streams get the highest priorities so camera frames sharing a link
+# never crowd them out; bulk sensor data is low priority and may drop under congestion.
+QOS: dict[str, tuple[str, str]] = {
+    "control/estop": ("REAL_TIME", "BLOCK"),
+    "robot/command": ("REAL_TIME", "DROP"),
+    "robot/gripper": ("REAL_TIME", "BLOCK"),
+    "robot/state": ("INTERACTIVE_HIGH", "DROP"),
+    "planner/command": ("INTERACTIVE_HIGH", "DROP"),
+    "clock": ("INTERACTIVE_HIGH", "DROP"),
+    "planner/status": ("INTERACTIVE_LOW", "BLOCK"),
+    "control/status": ("INTERACTIVE_LOW", "BLOCK"),
+    "sim/episode": ("INTERACTIVE_LOW", "BLOCK"),
+    "camera/rgbd": ("DATA_LOW", "DROP"),
+    "sim/truth": ("DATA_LOW", "DROP"),
+}
+DEFAULT_QOS = ("DATA", "DROP")
+
+
 @dataclass(frozen=True)
 class Keys:
     cell: str = "cell0"
