@@ -3,7 +3,7 @@ speed from decoding the RGBD frame to encoding the clouds (what the service does
 without the zenoh transport, which bench/bus.py measures).
 
     .venv/bin/python bench/perception.py                         # synthetic frames (no sim needed)
-    .venv/bin/python bench/perception.py --recording held_out.mcap   # sim episodes recorded with --truth
+    .venv/bin/python bench/perception.py --recording a.mcap b.mcap   # held-out sim episodes recorded with --truth
 
 Prints one JSON object. Per segmenter (the light and ResNet-50 FCNs, the light one OR'd with the
 skeleton capsules (the service default), and the non-learned depth fallback): ``hand_iou`` (hand points, crop-level), ``hand_as_object`` (share of true hand points
@@ -32,7 +32,7 @@ from common import codec  # noqa: E402
 from common import messages as m  # noqa: E402
 from common.geometry import matrix_to_pose  # noqa: E402
 from services.perception import synthetic as syn  # noqa: E402
-from services.perception.config import DEFAULT_MODEL, CropConfig  # noqa: E402
+from services.perception.config import DEFAULT_MODEL, CropConfig, NetConfig  # noqa: E402
 from services.perception.pipeline import Extractor  # noqa: E402
 from services.perception.segment import DepthSegmenter, NetSegmenter, UnionSegmenter  # noqa: E402
 
@@ -116,10 +116,11 @@ def speed(ex: Extractor, frames, repeats: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--recording", type=Path, help="held-out MCAP with camera/rgbd, camera/body and sim/truth")
+    ap.add_argument("--recording", type=Path, nargs="+",
+                    help="held-out MCAP file(s) with camera/rgbd, camera/body and sim/truth (and robot/state)")
     ap.add_argument("--light", type=Path, default=DEFAULT_MODEL, help="light checkpoint")
     ap.add_argument("--resnet50", type=Path, default=DEFAULT_MODEL.with_name("hand_resnet50.pt"))
-    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--frames", type=int, default=12, help="frames per recording (or synthetic frames)")
     ap.add_argument("--every", type=int, default=1, help="use every N-th frame of the recording")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (the service's net.threads)")
@@ -132,8 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     from services.perception.net import HandSegNet, save_checkpoint
 
     if args.recording:
-        qual_frames = recording_frames(args.recording, args.frames, args.every)
-        source = f"recording {args.recording}"
+        qual_frames = [f for r in args.recording for f in recording_frames(r, args.frames, args.every)]
+        source = "held-out sim recordings: " + ", ".join(str(r) for r in args.recording)
     else:
         qual_frames = synthetic_frames(640, 360, args.frames, seed=100)
         source = "synthetic ray-cast frames (services/perception/synthetic.py); no sim episodes"
@@ -158,7 +159,9 @@ def main(argv: list[str] | None = None) -> int:
             save_checkpoint(path, HandSegNet(arch), 160, {"note": "random weights, timing only"})
         segmenters[arch] = (NetSegmenter(path, "cpu", threads=args.threads), trained)
         if arch == "light":  # the service's default: the net's mask OR the skeleton capsules
-            segmenters["light+skeleton"] = (UnionSegmenter(segmenters[arch][0], DepthSegmenter()), trained)
+            nc = NetConfig()
+            segmenters["light+skeleton"] = (UnionSegmenter(segmenters[arch][0], DepthSegmenter(
+                nc.union_finger_radius_m, nc.union_palm_radius_m)), trained)
     out: dict = {"source": source, "threads": args.threads, "cpu_count": os.cpu_count(), "segmenters": {}}
     for name, (seg, trained) in segmenters.items():
         ex = Extractor(seg, crop, robot_distance=robot_distance)

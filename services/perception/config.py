@@ -63,8 +63,10 @@ class NetConfig(BaseModel):
     threads: int = Field(default=1, ge=1, le=64, description="torch CPU threads")
     union_skeleton: bool = Field(
         default=True,
-        description="hand = net mask OR near the tracked skeleton (depth_seg radii): fewer hand points called object",
+        description="hand = net mask OR near the tracked skeleton (the radii below): fewer hand points called object",
     )
+    union_finger_radius_m: float = Field(default=0.015, gt=0.0, description="skeleton radius of the union (tighter than the fallback's)")
+    union_palm_radius_m: float = Field(default=0.035, gt=0.0)
 
 
 class ColorConfig(BaseModel):
@@ -85,7 +87,7 @@ class DepthSegConfig(BaseModel):
     finger_radius_m: float = Field(default=0.045, gt=0.0, description="half a hand's width")
     palm_radius_m: float = Field(default=0.06, gt=0.0)
     forearm_m: float = Field(default=0.25, ge=0.0, description="extend the wrist-palm axis this far back (the forearm)")
-    forearm_radius_m: float = Field(default=0.08, gt=0.0, description="the forearm in a sleeve is thicker than a finger")
+    forearm_radius_m: float = Field(default=0.09, gt=0.0, description="the forearm in a sleeve is thicker than a finger")
 
 
 class MatchConfig(BaseModel):

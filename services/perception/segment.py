@@ -92,7 +92,7 @@ class DepthSegmenter(Segmenter):
     name = "depth"
 
     def __init__(self, finger_radius_m: float = 0.045, palm_radius_m: float = 0.06, forearm_m: float = 0.25,
-                 forearm_radius_m: float = 0.08) -> None:
+                 forearm_radius_m: float = 0.09) -> None:
         self.finger_radius_m = finger_radius_m
         self.palm_radius_m = palm_radius_m
         self.forearm_m = forearm_m
@@ -189,7 +189,10 @@ def make_segmenter(cfg) -> Segmenter:
     depth = DepthSegmenter(d.finger_radius_m, d.palm_radius_m, d.forearm_m, d.forearm_radius_m)
     if kind == "net":
         net = NetSegmenter(cfg.net.checkpoint, cfg.net.device, cfg.net.threshold, cfg.net.threads)
-        return UnionSegmenter(net, depth) if cfg.net.union_skeleton else net
+        if not cfg.net.union_skeleton:
+            return net
+        return UnionSegmenter(net, DepthSegmenter(cfg.net.union_finger_radius_m, cfg.net.union_palm_radius_m,
+                                                  d.forearm_m, d.forearm_radius_m))
     if kind == "depth":
         return depth
     if kind == "color":
