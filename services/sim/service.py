@@ -197,6 +197,9 @@ class SimService(Service):
     # --- setup -------------------------------------------------------------------------------
     def setup(self) -> None:
         self.scenario = load_scenario(self.cfg.scenario)
+        # The render thread runs numpy under the GIL; Python's default 5 ms switch interval would
+        # let it hold the physics thread up to 5 ms, longer than one 4 ms control tick.
+        sys.setswitchinterval(0.001)
         b = self.bus
         self.sub_joint = b.subscribe("robot/command", m.JointCommand, queue=1)
         self.sub_gripper = b.subscribe("robot/gripper", m.GripperCommand, queue=16)
