@@ -67,6 +67,7 @@ class Scene:
     def __init__(self, name: str, rng: np.random.Generator):
         from services.sim import objects
 
+        self.name = name
         spec = physics.new_spec()
         self.handle = objects.add_object(spec, spec.worldbody, objects.get_object(name), name="object")
         self.model = spec.compile()
@@ -180,13 +181,25 @@ def rate(scene: Scene, method: str, steps: int, device: str = "cpu") -> tuple[fl
             break
     pl.params = replace(pl.params, refine=replace(pl.params.refine, resample_below=0, min_score=0.0))
     n = len(pl.state)
+    if 0 < n < 200:
+        # the sampler found fewer distinct grasps on this object: replicate them (5 mm apart) so
+        # that 200 are refined; the cost per grasp is the same
+        from services.grasping.refine import GraspState
+
+        k = np.arange(200) % n
+        poses = pl.state.poses[k].copy()
+        poses[n:, :3, 3] += pl.rng.normal(0, 0.005, (200 - n, 3))
+        pl.state = GraspState(poses, pl.state.scores[k], pl.state.widths[k], np.arange(200))
+        pl.next_id = 200
+        pl.best_id = None
+        pl._smoothed = {}
     times = []
     for _ in range(steps):
         c = scene.cloud()
         t0 = time.perf_counter()
         pl.process(c, scene.hand, scene.palm)
         times.append(time.perf_counter() - t0)
-    return 1.0 / float(np.median(times)), n
+    return 1.0 / float(np.median(times)), len(pl.state)
 
 
 def bus_latency(scene: Scene, n: int = 40) -> tuple[float, float]:
@@ -246,8 +259,11 @@ def main(argv=None) -> int:
     from services.grasping import graspnet
 
     rng = np.random.default_rng(args.seed)
-    scenes = [Scene(n, rng) for n in PAPER_OBJECTS[: args.objects]]
-    skipped = [n for n, s in zip(PAPER_OBJECTS, scenes) if not s.ok]
+    names = list(PAPER_OBJECTS[: args.objects])
+    if args.rates_only:
+        names = ["mayo_bottle"]
+    scenes = [Scene(n, rng) for n in names]
+    skipped = [s.name for s in scenes if not s.ok]
     scenes = [s for s in scenes if s.ok]
     out: dict = {"objects": len(scenes), "skipped_objects": skipped, "default": DEFAULT}
     have_gn = graspnet.DEFAULT_CHECKPOINT.is_file() and not args.no_graspnet
@@ -262,18 +278,22 @@ def main(argv=None) -> int:
     if by:
         out["hand_collisions"] = by[DEFAULT]["hand_collisions"]
         out["hand_collisions_by_method"] = {k: v["hand_collisions"] for k, v in by.items()}
-        names = [n for n in PAPER_OBJECTS[: args.objects] if n not in skipped]
+        names = [s.name for s in scenes]
         out["per_object"] = {k: dict(zip(names, v["per_object"])) for k, v in by.items()}
+    # rates and latency on an object the default sampler fills the set for (a bottle), so that
+    # 200 grasps are really refined (a flat newspaper may give none)
+    timed = next((sc for sc in scenes if sc.name == "mayo_bottle"), scenes[0])
+    out["timed_object"] = timed.name
     if not args.rates_only:
         out["jitter_cm"], out["jitter_deg"] = jitter(scenes, DEFAULT, resample=False)
         out["jitter_cm_resample"], out["jitter_deg_resample"] = jitter(scenes, DEFAULT, resample=True)
-    out["hz_200"], out["grasps_timed"] = rate(scenes[0], DEFAULT, 15)
+    out["hz_200"], out["grasps_timed"] = rate(timed, DEFAULT, 15)
     if have_gn:
-        out["hz_200_graspnet_fast"], _ = rate(scenes[0], "graspnet_analytic", 10)
-        out["hz_200_graspnet"], _ = rate(scenes[0], "graspnet_full", 2)
-        out["hz_200_graspnet_cuda"] = rate(scenes[0], "graspnet_full", 5, "cuda")[0] if torch.cuda.is_available() else None
+        out["hz_200_graspnet_fast"], _ = rate(timed, "graspnet_analytic", 10)
+        out["hz_200_graspnet"], _ = rate(timed, "graspnet_full", 2)
+        out["hz_200_graspnet_cuda"] = rate(timed, "graspnet_full", 5, "cuda")[0] if torch.cuda.is_available() else None
     if not args.no_bus:
-        out["p50_ms"], out["p99_ms"] = bus_latency(scenes[0])
+        out["p50_ms"], out["p99_ms"] = bus_latency(timed)
     print(json.dumps(out))
     return 0
 

@@ -308,6 +308,63 @@ def hand_collision(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> n
     return swept_gripper_mask(local, gr.MAX_WIDTH, params.hand_margin, params.approach_corridor).any(axis=1)
 
 
+@dataclass(frozen=True)
+class _Geometry:
+    """Per-grasp facts about the object points around each gripper (all (G,) arrays)."""
+
+    collide: np.ndarray   # more stray points in the gripper (and corridor) than tolerated
+    n_in: np.ndarray      # observed points between the fingers
+    width: np.ndarray     # extent of every point (observed or mirrored) between the fingers, along y
+    xc: np.ndarray        # centroid of the observed points between the fingers (hand frame)
+    yc: np.ndarray        # middle of their extent along y
+    zc: np.ndarray
+    antipodal: np.ndarray  # mean |n . y| of the points at either end of the pinch
+
+
+def _group_min_max(g: np.ndarray, v: np.ndarray, G: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-group min and max of v for sorted group ids g (np.nonzero's row order)."""
+    lo, hi = np.full(G, np.inf), np.full(G, -np.inf)
+    if len(g):
+        starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+        lo[g[starts]] = np.minimum.reduceat(v, starts)
+        hi[g[starts]] = np.maximum.reduceat(v, starts)
+    return lo, hi
+
+
+def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geometry:
+    G = len(poses)
+    local = _local(poses, frame.points)                              # (G, N, 3)
+    m, corr = params.object_margin, params.approach_corridor
+    # collisions on the full (G, N) grid, then everything else on the few points that lie
+    # between the fingers (sparse)
+    box = gr.closing_region(gr.MAX_WIDTH)
+    inside_grid = _in_box(local, box.center, box.half_extents)
+    hit = swept_gripper_mask(local, gr.MAX_WIDTH, m, corr) & ~inside_grid
+    collide = hit.sum(axis=1) > params.object_collision_tolerance
+    gi, ni = np.nonzero(inside_grid)
+    pts = local[gi, ni]                                              # (S, 3)
+    inside_all = np.ones(len(gi), bool)
+    ly = pts[:, 1]
+    w_lo, w_hi = _group_min_max(gi, ly, G)
+    # what the fingers hold must have been seen: mirrored points only block and widen
+    ins = inside_all & frame.observed[ni]
+    g_in = gi[ins]
+    n_in = np.bincount(g_in, minlength=G)
+    ymin, ymax = _group_min_max(g_in, ly[ins], G)
+    has = n_in > 0
+    cnt = np.maximum(n_in, 1)
+    xc = np.bincount(g_in, weights=pts[ins, 0], minlength=G) / cnt
+    zc = np.bincount(g_in, weights=pts[ins, 2], minlength=G) / cnt
+    yc = np.where(has, 0.5 * (np.where(has, ymin, 0.0) + np.where(has, ymax, 0.0)), 0.0)
+    width = np.where(has & np.isfinite(w_lo), w_hi - w_lo, 0.0)
+    ny = np.abs(np.einsum("si,si->s", frame.normals[ni[ins]], poses[g_in, :3, 1]))
+    lo = ly[ins] < ymin[g_in] + 0.004
+    hi = ly[ins] > ymax[g_in] - 0.004
+    a_lo = np.bincount(g_in[lo], weights=ny[lo], minlength=G) / np.maximum(np.bincount(g_in[lo], minlength=G), 1)
+    a_hi = np.bincount(g_in[hi], weights=ny[hi], minlength=G) / np.maximum(np.bincount(g_in[hi], minlength=G), 1)
+    return _Geometry(collide, n_in, width, xc, yc, zc, 0.5 * (a_lo + a_hi))
+
+
 def score(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.ndarray, np.ndarray]:
     """f(g) in [0, 1] for each pose on this frame's object cloud (0 = collides or holds nothing),
     and the width the gripper would close to. Hand collisions are not scored here
@@ -315,42 +372,17 @@ def score(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.n
     G = len(poses)
     if not G or not len(frame.points):
         return np.zeros(G), np.zeros(G)
-    local = _local(poses, frame.points)
-    inside_all = closing_mask(local, gr.MAX_WIDTH)       # (G, N)
-    hits = swept_gripper_mask(local, gr.MAX_WIDTH, params.object_margin, params.approach_corridor)
-    hits &= ~inside_all
-    collide = hits.sum(axis=1) > params.object_collision_tolerance
-    # what the fingers hold must have been seen: mirrored points only block and widen
-    inside = inside_all & frame.observed[None, :]
-    n_in = inside.sum(axis=1)
-    y_all = local[..., 1]
-    w_lo = np.where(inside_all, y_all, np.inf).min(axis=1)
-    w_hi = np.where(inside_all, y_all, -np.inf).max(axis=1)
-    y = local[..., 1]
-    ymin = np.where(inside, y, np.inf).min(axis=1)
-    ymax = np.where(inside, y, -np.inf).max(axis=1)
-    width = np.where(n_in > 0, w_hi - w_lo, 0.0)
-    cnt = np.maximum(n_in, 1)
-    xc = np.where(inside, local[..., 0], 0.0).sum(axis=1) / cnt
-    zc = np.where(inside, local[..., 2], 0.0).sum(axis=1) / cnt
-    yc = np.where(n_in > 0, 0.5 * (np.where(n_in > 0, ymin, 0) + np.where(n_in > 0, ymax, 0)), 0.0)
-    # antipodality: |n . y| of the points at either end of the pinched extent
-    ny = np.abs(frame.normals @ poses[:, :3, 1].T).T                 # (G, N)
-    near_lo = inside & (y < ymin[:, None] + 0.004)
-    near_hi = inside & (y > ymax[:, None] - 0.004)
-    a_lo = np.where(near_lo, ny, 0).sum(1) / np.maximum(near_lo.sum(1), 1)
-    a_hi = np.where(near_hi, ny, 0).sum(1) / np.maximum(near_hi.sum(1), 1)
-    antipodal = 0.5 * (a_lo + a_hi)
-    fill = 1.0 - np.exp(-n_in / 15.0)
-    centring = (np.exp(-((yc / 0.012) ** 2)) * np.exp(-((xc / 0.006) ** 2))
-                * np.exp(-(((zc - params.contact_depth) / 0.015) ** 2)))
+    g = _geometry(frame, poses, params)
+    fill = 1.0 - np.exp(-g.n_in / 15.0)
+    centring = (np.exp(-((g.yc / 0.012) ** 2)) * np.exp(-((g.xc / 0.006) ** 2))
+                * np.exp(-(((g.zc - params.contact_depth) / 0.015) ** 2)))
     pref = 0.5 + 0.25 * (1.0 + poses[:, :3, 2] @ frame.preferred_approach)
     # room between the object and each open finger: depth noise and a slightly wrong guess of
     # the unseen back make a grasp that fills the opening collide
-    room = np.clip((gr.MAX_WIDTH - width - 0.004) / 0.016, 0.0, 1.0)
-    s = (0.2 + 0.8 * antipodal) * fill * centring * pref * (0.3 + 0.7 * room)
-    ok = (~collide) & (n_in >= params.min_points_in_region) & (width < gr.MAX_WIDTH - 0.004)
-    return np.where(ok, s, 0.0), np.clip(width, 0.0, gr.MAX_WIDTH)
+    room = np.clip((gr.MAX_WIDTH - g.width - 0.004) / 0.016, 0.0, 1.0)
+    s = (0.2 + 0.8 * g.antipodal) * fill * centring * pref * (0.3 + 0.7 * room)
+    ok = (~g.collide) & (g.n_in >= params.min_points_in_region) & (g.width < gr.MAX_WIDTH - 0.004)
+    return np.where(ok, s, 0.0), np.clip(g.width, 0.0, gr.MAX_WIDTH)
 
 
 def object_gate(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.ndarray, np.ndarray]:
@@ -360,17 +392,9 @@ def object_gate(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tupl
     G = len(poses)
     if not G or not len(frame.points):
         return np.zeros(G), np.zeros(G)
-    local = _local(poses, frame.points)
-    inside = closing_mask(local, gr.MAX_WIDTH)
-    hits = swept_gripper_mask(local, gr.MAX_WIDTH, params.object_margin, params.approach_corridor) & ~inside
-    n_in = (inside & frame.observed[None, :]).sum(axis=1)
-    y = local[..., 1]
-    ymin = np.where(inside, y, np.inf).min(axis=1)
-    ymax = np.where(inside, y, -np.inf).max(axis=1)
-    width = np.where(n_in > 0, ymax - ymin, 0.0)
-    ok = ((hits.sum(axis=1) <= params.object_collision_tolerance) & (n_in >= params.min_points_in_region)
-          & (width < gr.MAX_WIDTH - 0.004))
-    return ok.astype(np.float64), np.clip(width, 0.0, gr.MAX_WIDTH)
+    g = _geometry(frame, poses, params)
+    ok = (~g.collide) & (g.n_in >= params.min_points_in_region) & (g.width < gr.MAX_WIDTH - 0.004)
+    return ok.astype(np.float64), np.clip(g.width, 0.0, gr.MAX_WIDTH)
 
 
 def sample(frame: Frame, n: int, rng: np.random.Generator, params: AnalyticParams,

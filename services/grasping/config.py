@@ -28,7 +28,7 @@ class GraspingConfig(ServiceConfig):
     publish_best: int = Field(default=100, ge=1, le=2000, description="grasps published, best first")
     perturb_m: float = Field(default=0.02, ge=0, description="half-range of the uniform translation perturbation")
     min_score: float = Field(default=0.05, ge=0, le=1, description="grasps scoring below this on a new cloud are dropped")
-    resample_below: int = Field(default=100, ge=0, description="resample from the sampler when fewer grasps survive")
+    resample_below: int = Field(default=50, ge=0, description="resample from the sampler when fewer grasps survive")
     acceptance_power: float = Field(
         default=4.0, gt=0,
         description="1 = paper eq. 1 exactly; > 1 accepts worse perturbations with (f'/f)^power (tempered MH): "

@@ -13,8 +13,8 @@ The test, in the object's frame (object free at the origin, fingers open):
      70 N force limit) for CLOSE_S: both pads must touch the object, else "miss";
   3. with gravity (along -z of the world, the object's frame), lift 5 cm and shake the hand for
      SHAKE_S: 2 cm, 2 Hz translations along every axis and +-15 degree turns about the approach
-     axis; the object
-     must still touch both pads and stay within 3 cm of where it sat in the hand: else "dropped".
+     axis; the object must still touch both pads (HandoverSim's rule): else "dropped". How far
+     it slid in the hand is reported (drift_m).
 """
 
 from __future__ import annotations
@@ -79,6 +79,7 @@ def new_spec() -> mujoco.MjSpec:
 class PhysicsResult:
     success: bool
     reason: str  # "held", "collision", "miss", "dropped"
+    drift_m: float = 0.0  # how far the object moved in the hand while shaken
 
 
 class GraspPhysics:
@@ -179,9 +180,11 @@ class GraspPhysics:
         T_end[:3, :3] = quat_to_matrix(d.mocap_quat[self.hand_mocap])
         T_end[:3, 3] = d.mocap_pos[self.hand_mocap]
         drift = float(np.linalg.norm(self._obj_in_hand(T_end) - ref))
-        if not (left and right) or drift > 0.03:
-            return PhysicsResult(False, "dropped")
-        return PhysicsResult(True, "held")
+        # HandoverSim's rule: held while both fingers touch the object. The drift of the object
+        # in the hand is reported, not judged: a deformable's root panel swings while held.
+        if not (left and right):
+            return PhysicsResult(False, "dropped", drift)
+        return PhysicsResult(True, "held", drift)
 
     def test_many(self, poses: np.ndarray, progress: Callable[[int], None] | None = None,
                   object_pose: np.ndarray | None = None) -> np.ndarray:
