@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("common.router:main", "run a zenoh router from a deploy/zenoh config"),
     "sim": ("services.sim.service:main", "the simulated cell (same as handover-sim)"),
     "perception": ("services.perception.cli:main", "hand segmentation: label, train, eval; calibrate"),
+    "calibrate": ("services.perception.cli:calibrate_main", "camera-to-robot calibration with a ChArUco board on the gripper"),
     "grasping": ("services.grasping.cli:main", "grasp networks: dataset, train, eval"),
     "planner": ("services.planner.cli:main", "planner tools"),
     "control": ("services.control.cli:main", "control tools"),

@@ -91,11 +91,20 @@ class DepthSegConfig(BaseModel):
 
 
 class MatchConfig(BaseModel):
-    """Body frames arrive late (the Kinect tracker: ~0.2 s); they are matched to RGBD by stamp."""
+    """Body frames arrive late (the Kinect tracker: ~0.2 s); they are matched to RGBD by stamp.
+
+    Default: no waiting. Each new RGBD frame is paired with the nearest body frame already
+    received (within max_dt_ms), which is usually the one ~0.2 s older. Waiting for the exactly
+    matching body frame would add the tracker's whole latency to every cloud and push clouds past
+    the 0.3 s deadline (DESIGN) before grasping and planning even start. The price is a crop
+    centred where the palm was 0.2 s ago: the planner only approaches once the palm is under
+    2 cm/s, i.e. a few millimetres of offset inside a 20 cm crop. Set wait_ms = 300 and
+    max_dt_ms = 40 for exact pairing.
+    """
 
     model_config = ConfigDict(extra="forbid")
-    max_dt_ms: float = Field(default=40.0, gt=0.0, description="body and rgbd stamps further apart do not match")
-    wait_ms: float = Field(default=300.0, ge=0.0, description="how long an rgbd frame waits for its body frame")
+    max_dt_ms: float = Field(default=350.0, gt=0.0, description="body and rgbd stamps further apart do not match")
+    wait_ms: float = Field(default=0.0, ge=0.0, description="how long an rgbd frame waits for its body frame")
     history: int = Field(default=32, ge=1, le=1024)
 
 
