@@ -29,6 +29,8 @@ class GraspingConfig(ServiceConfig):
     perturb_m: float = Field(default=0.02, ge=0, description="half-range of the uniform translation perturbation")
     min_score: float = Field(default=0.05, ge=0, le=1, description="grasps scoring below this on a new cloud are dropped")
     resample_below: int = Field(default=50, ge=0, description="resample from the sampler when fewer grasps survive")
+    resample_min: int = Field(default=10, ge=0, description="fewer survivors than this: resample on this frame")
+    resample_every: int = Field(default=5, ge=1, description="otherwise resample at most every this many frames")
     acceptance_power: float = Field(
         default=4.0, gt=0,
         description="1 = paper eq. 1 exactly; > 1 accepts worse perturbations with (f'/f)^power (tempered MH): "

@@ -128,6 +128,7 @@ class GraspPipeline:
         self.last_palm: np.ndarray | None = None
         self.best_id: int | None = None
         self._smoothed: dict[int, float] = {}
+        self.frames_since_resample = 1 << 30
 
     def _carry(self, palm_T: np.ndarray | None) -> bool:
         p = self.params
@@ -188,7 +189,9 @@ class GraspPipeline:
                 s, w = score(p)  # the set is ranked by one evaluator
             return p, s, w
 
-        res = refine_step(self.state, score, hand, sample, self.rng, self.params.refine, self.next_id)
+        res = refine_step(self.state, score, hand, sample, self.rng, self.params.refine, self.next_id,
+                          self.frames_since_resample)
+        self.frames_since_resample = 0 if res.resampled else self.frames_since_resample + 1
         self.state, self.next_id = self._keep_incumbent(self._smooth(res.state)), res.next_id
         return FrameResult(self.state, res, carried)
 
@@ -199,7 +202,8 @@ def pipeline_from_config(cfg) -> GraspPipeline:
                                        viewpoint=cfg.camera_position)
     params = PipelineParams(
         refine=RefineParams(n_grasps=cfg.n_grasps, perturb_m=cfg.perturb_m, min_score=cfg.min_score,
-                            resample_below=cfg.resample_below, acceptance_power=cfg.acceptance_power),
+                            resample_below=cfg.resample_below, resample_min=cfg.resample_min,
+                            resample_every=cfg.resample_every, acceptance_power=cfg.acceptance_power),
         keep_best_margin=cfg.keep_best_margin,
         analytic=a_params,
         follow_palm=cfg.follow_palm,

@@ -72,6 +72,12 @@ class RefineParams:
     perturb_m: float = 0.02
     min_score: float = 0.05
     resample_below: int = 100
+    # Sampling costs several times a refinement step, and a set that stays small (a small or
+    # half-hidden object gives few valid grasps) would otherwise resample on every frame. Below
+    # resample_min survivors it resamples at once (fast hand motion wiped the set); between
+    # resample_min and resample_below at most every resample_every frames.
+    resample_min: int = 10
+    resample_every: int = 1
     eps: float = 1e-4
     # 1.0 is eq. 1 exactly. Above 1 the chain targets f^power instead of f (tempered MH): it
     # stays nearer the evaluator's maxima, so a still object gives a still best grasp.
@@ -116,6 +122,7 @@ def refine_step(
     rng: np.random.Generator,
     params: RefineParams,
     next_id: int,
+    frames_since_resample: int = 1 << 30,
 ) -> RefineResult:
     """One Metropolis-Hastings step of the whole set on a new frame (see the module docstring)."""
     accepted = 0
@@ -140,7 +147,8 @@ def refine_step(
         dropped_hand, dropped_low = int(hit.sum()), int(low.sum())
         state = state.take(~(hit | low))
     resampled = 0
-    if len(state) < params.resample_below:
+    due = frames_since_resample >= params.resample_every or len(state) < params.resample_min
+    if len(state) < params.resample_below and due:
         p, s, w = sample(params.n_grasps - len(state), rng)
         if len(p):
             ids = np.arange(next_id, next_id + len(p), dtype=np.int64)

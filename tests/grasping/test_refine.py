@@ -132,3 +132,31 @@ def test_ids_are_stable_across_steps():
                           RefineParams(n_grasps=20, resample_below=0), next_id=20)
         assert sorted(res.state.ids.tolist()) == list(range(20))
         state = res.state
+
+
+def test_resampling_is_rate_limited_between_min_and_threshold():
+    from services.grasping.refine import GraspState, RefineParams, refine_step
+
+    rng = np.random.default_rng(0)
+    poses = np.tile(np.eye(4), (20, 1, 1))
+    state = GraspState(poses, np.full(20, 0.9), np.full(20, 0.9), np.arange(20, dtype=np.int64))
+    calls = []
+
+    def score(p):
+        return np.full(len(p), 0.9), np.full(len(p), 0.9)
+
+    def hand(p):
+        return np.zeros(len(p), bool)
+
+    def sample(n, rng):
+        calls.append(n)
+        return np.tile(np.eye(4), (n, 1, 1)), np.full(n, 0.5), np.full(n, 0.5)
+
+    params = RefineParams(n_grasps=40, resample_below=30, resample_min=10, resample_every=5)
+    refine_step(state, score, hand, sample, rng, params, 20, frames_since_resample=1)
+    assert calls == []  # 20 survivors, under the threshold but above the minimum: not yet due
+    refine_step(state, score, hand, sample, rng, params, 20, frames_since_resample=5)
+    assert calls == [20]
+    few = state.take(np.arange(5))
+    refine_step(few, score, hand, sample, rng, params, 20, frames_since_resample=0)
+    assert calls == [20, 35]  # under the minimum: resampled at once
