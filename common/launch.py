@@ -29,6 +29,10 @@ from common import messages as m
 from common.bus import Bus
 
 ROOT = Path(__file__).resolve().parents[1]
+# The sim's default pace for demo and eval. On a 2-core laptop the sim, five services and the
+# recorder share the CPU; at half real time every service keeps its rate in sim time (the
+# issue's floor is 0.5; `--rtf 1.0` on a machine with cores to spare).
+DEFAULT_RTF = 0.5
 
 # name -> python module run with `python -m`; order is start order.
 SERVICES: dict[str, str] = {
@@ -366,6 +370,9 @@ def demo_main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", metavar="FILE", help="write the episode as one entry of `handover eval`'s format")
     p.add_argument("--runs", default="runs", help="output folder (default runs/)")
     p.add_argument("--no-report", action="store_true", help="skip the pictures")
+    p.add_argument("--rtf", type=float, default=DEFAULT_RTF,
+                   help="sim real-time factor (default %(default)s: on 2 cores every service shares the CPU "
+                        "with the sim; use 1.0 on a bigger machine)")
     _common_args(p)
     args = p.parse_args(argv)
     run_dir = Path(args.runs) / time.strftime("%Y%m%d-%H%M%S")
@@ -375,7 +382,8 @@ def demo_main(argv: list[str] | None = None) -> int:
     with Bus.open(args.zenoh_config, args.cell) as bus:
         stack = None
         try:
-            stack = Stack(bus, run_dir, args.zenoh_config, record=run_dir / "demo.mcap")
+            stack = Stack(bus, run_dir, args.zenoh_config, record=run_dir / "demo.mcap",
+                          extra={"sim": ["--rtf", str(args.rtf)]})
             res = stack.episode(args.scenario, args.seed, args.object, args.timeout)
             res.run_dir = str(run_dir)
             lat = stack.latency_sim_ms, stack.latency_wall_ms
