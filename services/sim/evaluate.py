@@ -29,10 +29,14 @@ from services.sim.scenario import list_scenarios, load_scenario
 HANDOVERSIM_LIMIT_S = 13.0
 
 # The `paper` profile: the method as published, the baseline every claim is measured against.
+# Perception and grasping take the newest input each loop, so their loop rate is their output
+# rate: 9 FPS segmentation and 5 Hz grasps as in the paper. The planner runs at 10 Hz with IK one
+# candidate at a time under a time limit (Trac-IK's way). Not reproduced: segmentation of the
+# full frame (ours always segments the crop's region of interest).
 PAPER_PROFILE: dict[str, list[str]] = {
-    "perception": ["--set", "rate_hz=9", "--set", "roi=false"],
+    "perception": ["--set", "rate_hz=9"],
     "grasping": ["--set", "rate_hz=5"],
-    "planner": ["--set", "rate_hz=10", "--set", "ik_mode=\"paper\""],
+    "planner": ["--set", "rate_hz=10", "--set", "checks.ik_mode=paper"],
 }
 
 
@@ -167,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compare", choices=["paper"], help="also run the paper profile on the same seeds")
     p.add_argument("--timeout", type=float, default=300.0, help="wall seconds per episode before giving up")
     p.add_argument("--runs", default="runs", help="logs under runs/eval-<stamp>/")
+    p.add_argument("--rtf", type=float, default=None, help="sim real-time factor (default: handover demo's)")
     p.add_argument("--cell", default="cell0")
     p.add_argument("--zenoh-config", metavar="FILE.json5")
     args = p.parse_args(argv)
@@ -176,13 +181,16 @@ def main(argv: list[str] | None = None) -> int:
     if not scenarios:
         print(f"handover eval: no scenarios in suite {args.suite!r}", file=sys.stderr)
         return 2
+    from common.launch import DEFAULT_RTF
+
     run_dir = Path(args.runs) / time.strftime("eval-%Y%m%d-%H%M%S")
-    ours = run_suite(scenarios, args.trials, {}, "ours", args.timeout, run_dir, args.zenoh_config, args.cell,
+    sim = {"sim": ["--rtf", str(args.rtf or DEFAULT_RTF)]}
+    ours = run_suite(scenarios, args.trials, sim, "ours", args.timeout, run_dir, args.zenoh_config, args.cell,
                      args.first_seed)
     print_report(ours, "ours")
     out = {"suite": args.suite, "trials": args.trials, **ours}
     if args.compare == "paper":
-        paper = run_suite(scenarios, args.trials, PAPER_PROFILE, "paper", args.timeout, run_dir, args.zenoh_config,
+        paper = run_suite(scenarios, args.trials, {**PAPER_PROFILE, **sim}, "paper", args.timeout, run_dir, args.zenoh_config,
                           args.cell, args.first_seed)
         print_report(paper, "paper")
         print("\nours / paper:")
