@@ -56,12 +56,13 @@ class ChecksConfig(_Section):
     use_table: bool = Field(True, description="reject configurations whose spheres come near the table")
     table: tuple[float, float, float, float, float] = Field((-0.30, 1.00, -0.70, 0.70, 0.0), description="table top x_min, x_max, y_min, y_max, z in base (the sim's cell)")
     table_clearance_m: float = Field(0.02, ge=0, description="arm-to-table clearance")
+    tick_budget_s: float = Field(0.04, gt=0, description="candidate checks per tick stop after this (at least one is checked; no RRT starts past it): the loop keeps its 15 Hz")
 
 
 class TaskConfig(_Section):
     still_speed_mps: float = Field(0.02, gt=0, description="palm slower than this counts as still")
     still_time_s: float = Field(0.5, ge=0, description="for this long before the approach starts")
-    still_window_s: float = Field(0.2, gt=0, description="window over which the palm speed is measured")
+    still_window_s: float = Field(1.0, gt=0, description="window of the least-squares palm velocity (ours: 1 s keeps the fit's noise under 1 cm/s with ~1 cm body-tracking jitter at 15 Hz)")
     hand_lost_s: float = Field(0.5, ge=0, description="hand unseen this long: the task goes back to waiting")
     at_standoff_pos_m: float = Field(0.02, gt=0, description="standoff reached within this distance ...")
     at_standoff_rot_rad: float = Field(0.15, gt=0, description="... and this angle: start the grasp")

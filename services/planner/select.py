@@ -275,6 +275,7 @@ class CheckParams:
     use_table: bool = True
     table: tuple[float, float, float, float, float] = (-0.30, 1.00, -0.70, 0.70, 0.0)
     table_clearance_m: float = 0.02
+    tick_budget_s: float = 0.04
 
 
 class SeedBank:
@@ -330,15 +331,26 @@ _GRIPPER_SAMPLES = _gripper_samples()
 
 
 class _Validity:
-    """A state checker for common.robot.paths: one q -> bool, and ``batch`` for a segment."""
+    """A state checker for common.robot.paths: one q -> bool, and ``batch`` for a segment.
 
-    def __init__(self, checker: RobotChecker, clearance: float):
-        self.checker, self.clearance = checker, clearance
+    ``deadline`` (time.perf_counter() seconds) bounds the one-state calls, which only OMPL
+    makes: past it every state reads as blocked. OMPL looks at its time limit only between
+    iterations, and one RRT-Connect extension checks a whole motion state by state (~4 ms a
+    state in Python), so a 50 ms limit overran to 0.5-1.5 s on real scenes and stalled the
+    planner loop past control's 200 ms command watchdog. Refusing states can only make the
+    planner fail (no path), never accept a colliding one; ``batch`` (the straight line and the
+    re-check of a found path) stays exact.
+    """
+
+    def __init__(self, checker: RobotChecker, clearance: float, deadline: float | None = None):
+        self.checker, self.clearance, self.deadline = checker, clearance, deadline
 
     def batch(self, Q: np.ndarray) -> np.ndarray:
         return self.checker.valid(Q, self.clearance)
 
     def __call__(self, q: np.ndarray) -> bool:
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            return False
         return bool(self.checker.valid(np.asarray(q, dtype=np.float64)[None], self.clearance)[0])
 
 
@@ -509,6 +521,7 @@ class RobotChecker:
             return np.stack([self.q, q_goal]), "straight"
         if rrt_left <= 0:
             return None, "path_blocked"
+        checker.deadline = time.perf_counter() + self.p.rrt_time_s
         res = paths.rrt_connect(self.q, q_goal, checker, time_limit=self.p.rrt_time_s,
                                 step=self.p.path_step_rad)
         if not res.success:
@@ -599,6 +612,9 @@ class RobotChecker:
             order = order[far]
 
         n_ik_ok, checked, rrt_left = 0, 0, self.p.max_rrt_per_tick
+        # the tick's time budget: past it, no RRT is started and no further candidate is checked
+        # (the loop must publish at 15 Hz; the next tick goes on from the cheapest candidates)
+        t_end = time.perf_counter() + self.p.tick_budget_s
         # IK in batches in cost order, growing 4x each time: the cheapest candidates usually pass,
         # so the first small batch is often all a tick needs; the failures get bigger batches
         bounds, size = [0], self.p.ik_chunk if self.p.ik_chunk > 0 else max(1, len(order))
@@ -614,6 +630,9 @@ class RobotChecker:
                 i = int(i)
                 if checked >= self.p.max_checked:
                     reject("check_budget")
+                    return CheckReport(None, n_ik_ok, checked, rejected)
+                if checked and time.perf_counter() > t_end:
+                    reject("time_budget")
                     return CheckReport(None, n_ik_ok, checked, rejected)
                 if self.p.ik_mode == "batched":
                     if not ok[r]:
@@ -642,6 +661,8 @@ class RobotChecker:
                     reject("line_blocked")
                     continue
                 line, pushed = walked
+                if time.perf_counter() > t_end:
+                    rrt_left = 0
                 path, kind = self.joint_path(q_s, rrt_left, slack)
                 if kind == "rrt":
                     rrt_left -= 1

@@ -56,7 +56,7 @@ class TaskParams:
 
     still_speed_mps: float = 0.02
     still_time_s: float = 0.5
-    still_window_s: float = 0.2
+    still_window_s: float = 1.0
     hand_lost_s: float = 0.5
     at_standoff_pos_m: float = 0.02
     at_standoff_rot_rad: float = 0.15
@@ -292,13 +292,18 @@ ACTIONS: tuple[type[Action], ...] = (
 
 
 class StillnessDetector:
-    """The palm is still when its speed over ``window_s`` stayed under ``speed_mps`` for ``hold_s``.
+    """The palm is still when its speed stayed under ``speed_mps`` for ``hold_s``.
 
-    The speed is the displacement across a short window rather than frame to frame, so that
-    millimetre jitter of the perceived palm at camera rate does not read as motion.
+    The speed is the least-squares velocity of the palm positions over the last ``window_s``
+    (a straight line fitted through every sample, not the displacement between two of them):
+    body tracking is noisy (about 1 cm per frame at 15 Hz), and a two-sample displacement over
+    0.2 s read such jitter as 5-10 cm/s, so a hand held still for 10 s was never "still". The
+    fit's noise falls with the window's length to the power 1.5; with a window of at least
+    ``hold_s`` a speed under the threshold is a mean speed under it over at least ``hold_s``,
+    which is the rule (the still time counts from the window's first sample).
     """
 
-    def __init__(self, speed_mps: float = 0.02, hold_s: float = 0.5, window_s: float = 0.2):
+    def __init__(self, speed_mps: float = 0.02, hold_s: float = 0.5, window_s: float = 1.0):
         self.speed_mps, self.hold_ns, self.window_ns = speed_mps, int(hold_s * 1e9), int(window_s * 1e9)
         self._hist: deque[tuple[int, np.ndarray]] = deque()
         self._still_since: int | None = None
@@ -314,15 +319,20 @@ class StillnessDetector:
         if self._hist and stamp_ns <= self._hist[-1][0]:
             return self.still(stamp_ns)
         self._hist.append((stamp_ns, p))
-        # keep one sample older than the window so the window is always spanned
-        while len(self._hist) > 2 and self._hist[1][0] <= stamp_ns - self.window_ns:
+        while len(self._hist) > 2 and self._hist[0][0] < stamp_ns - self.window_ns:
             self._hist.popleft()
-        t0, p0 = self._hist[0]
-        if stamp_ns - t0 < self.window_ns // 2:
+        t0 = self._hist[0][0]
+        # enough history: the window (or hold_s, if shorter) spanned, less a frame's slack
+        need_ns = min(self.window_ns, self.hold_ns) * 9 // 10
+        if len(self._hist) < 3 or stamp_ns - t0 < need_ns:
             self.speed = None  # not enough history to say
             self._still_since = None
             return False
-        self.speed = float(np.linalg.norm(p - p0) / ((stamp_ns - t0) * 1e-9))
+        t = np.array([h[0] for h in self._hist], dtype=np.float64) * 1e-9
+        x = np.array([h[1] for h in self._hist])
+        t -= t.mean()
+        v = (t[:, None] * (x - x.mean(axis=0))).sum(axis=0) / float((t * t).sum())
+        self.speed = float(np.linalg.norm(v))
         if self.speed < self.speed_mps:
             if self._still_since is None:
                 self._still_since = t0
