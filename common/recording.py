@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
-from mcap.exceptions import McapError
 from mcap.records import Channel, Chunk, Message as McapMessage, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
@@ -177,29 +176,25 @@ def read_messages(path: str | Path, keys: list[str] | None = None, result: ReadR
         sc = schemas.get(ch.schema_id)
         return RecordedMessage(ch.topic, rec.log_time, rec.publish_time, rec.data, sc.name if sc else "")
 
+    def handle(rec) -> Iterator[RecordedMessage]:
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
+        elif isinstance(rec, McapMessage):
+            out = emit(rec)
+            if out is not None:
+                yield out
+        elif isinstance(rec, Chunk):
+            for sub in breakup_chunk(rec):
+                yield from handle(sub)
+
     with open(p, "rb") as f:
         reader = StreamReader(f, skip_magic=False, record_size_limit=1 << 31)
         try:
             for rec in reader.records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, McapMessage):
-                    out = emit(rec)
-                    if out is not None:
-                        yield out
-                elif isinstance(rec, Chunk):
-                    for sub in breakup_chunk(rec):
-                        if isinstance(sub, Schema):
-                            schemas[sub.id] = sub
-                        elif isinstance(sub, Channel):
-                            channels[sub.id] = sub
-                        elif isinstance(sub, McapMessage):
-                            out = emit(sub)
-                            if out is not None:
-                                yield out
-        except (McapError, EOFError, ValueError, OSError, Exception) as exc:  # noqa: BLE001
+                yield from handle(rec)
+        except Exception as exc:  # noqa: BLE001
             # A killed writer leaves a partial record and no footer: everything before it stands.
             result.truncated = True
             result.error = f"{type(exc).__name__}: {exc}"
