@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from common.bus import Bus, local_config
+from tests.support import Proc, wait_for  # noqa: F401  (wait_for re-exported for tests)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,47 +51,16 @@ def bus(zenoh_config_file, cell):
     b.close()
 
 
-class ServiceProcess:
-    def __init__(self, args: list[str], log_path: Path):
-        self.args = args
-        self.log_path = log_path
-        self._log = open(log_path, "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"),
-                   LP_NUM_THREADS=os.environ.get("LP_NUM_THREADS", "1"))
-        self.proc = subprocess.Popen(args, cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=env)
-
-    def log(self) -> str:
-        self._log.flush()
-        return self.log_path.read_text(errors="replace")
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout: float = 5.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        return self.proc.returncode
-
-    def kill(self) -> None:
-        self.proc.kill()
-        self.proc.wait()
-
-
 @pytest.fixture
 def start_service(zenoh_config_file, cell, tmp_path):
     """start_service("services.planner.service", "--sim-time", ...) -> ServiceProcess."""
-    procs: list[ServiceProcess] = []
+    procs: list[Proc] = []
 
-    def start(module: str, *args: str) -> ServiceProcess:
+    def start(module: str, *args: str) -> Proc:
         name = module.replace(".", "_")
         cmd = [sys.executable, "-m", module, "--zenoh-config", str(zenoh_config_file), "--cell", cell, *args]
-        p = ServiceProcess(cmd, tmp_path / f"{name}-{len(procs)}.log")
+        env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")}
+        p = Proc(cmd, tmp_path / f"{name}-{len(procs)}.log", env)
         procs.append(p)
         return p
 
@@ -98,5 +68,3 @@ def start_service(zenoh_config_file, cell, tmp_path):
     for p in procs:
         p.stop()
 
-
-from tests.support import wait_for  # noqa: E402,F401  (re-exported for tests)

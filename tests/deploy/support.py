@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+from tests.support import Proc  # noqa: F401  (re-exported)
+
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
 MAKE_CERTS = DEPLOY / "make_certs.sh"
@@ -62,46 +64,6 @@ def client_config_file(gen, site, machine: str, identity: str, out: Path) -> Pat
     path = out / f"client-{machine}-{identity}.json5"
     path.write_text(json.dumps(gen.client_config(site, machine, identity)))
     return path
-
-
-class Proc:
-    """A child process with its output in a log file; stopped with SIGINT, then SIGKILL."""
-
-    def __init__(self, args: list[str], log_path: Path, env: dict | None = None):
-        self.args = args
-        self.log_path = log_path
-        self._log = open(log_path, "wb")
-        full_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
-        self.proc = subprocess.Popen(args, cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=full_env)
-
-    def log(self) -> str:
-        if not self._log.closed:
-            self._log.flush()
-        return self.log_path.read_text(errors="replace")
-
-    def wait_log(self, text: str, timeout: float = 15.0) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if text in self.log():
-                return True
-            if self.proc.poll() is not None:
-                return text in self.log()
-            time.sleep(0.05)
-        return False
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout: float = 5.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        return self.proc.returncode
 
 
 def start_router(config: Path, log_path: Path, prefix: list[str] | None = None) -> Proc:
