@@ -53,7 +53,7 @@ def bus(zenoh_config_file, cell):
 
 @pytest.fixture
 def start_service(zenoh_config_file, cell, tmp_path):
-    """start_service("services.planner.service", "--sim-time", ...) -> ServiceProcess."""
+    """start_service("services.planner.service", "--sim-time", ...) -> Proc."""
     procs: list[Proc] = []
 
     def start(module: str, *args: str) -> Proc:
