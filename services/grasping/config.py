@@ -42,7 +42,11 @@ class GraspingConfig(ServiceConfig):
         default=(0.30, -0.85, 0.50),
         description="camera position in base (the sim's by default): orients normals and mirrors the visible "
                     "surface to guess the object's unseen back; null = no completion")
-    follow_palm: bool = Field(default=True, description="carry the kept set with the palm's motion before refining")
+    # Off by default: the carry uses the palm pose from body tracking, whose noise (~1 cm and
+    # tens of degrees frame to frame in the sim) is over any usable deadband; carried by it, 85% of
+    # the kept set missed the object on the next frame (resampled on 92% of frames, best id new on
+    # 84 of 100 frames on the banana recording). Without it: 20% resampled, 7 changes, 9 ms/frame.
+    follow_palm: bool = Field(default=False, description="carry the kept set with the palm's motion before refining (needs a palm pose steadier than body tracking's)")
     follow_palm_deadband_m: float = Field(default=0.004, ge=0, description="palm moves below this are tracker noise")
     follow_palm_deadband_deg: float = Field(default=3.0, ge=0, description="palm turns below this are tracker noise")
     max_object_points: int = Field(default=1024, ge=16, description="object points used (random subset)")
