@@ -143,3 +143,17 @@ def test_clear_pose_keeps_away_from_the_hand():
     assert np.dot(T[:3, 2], to_obj / np.linalg.norm(to_obj)) > 0.99  # looks at the object
     assert abs(T[2, 1]) < 1e-9  # fingers horizontal
     np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9)
+
+
+def test_rrt_validity_refuses_states_past_its_deadline():
+    import time
+
+    from services.planner.select import CheckParams, RobotChecker, _Validity
+
+    chk = RobotChecker(CheckParams())
+    q = np.asarray(chk.kin.limits.q_home, dtype=np.float64)
+    v = _Validity(chk, 0.05)
+    assert v(q) and bool(v.batch(q[None])[0])
+    v.deadline = time.perf_counter() - 1.0
+    # the one-state calls (OMPL's) fail past the deadline; the exact batch check does not change
+    assert not v(q) and bool(v.batch(q[None])[0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from services.planner.task import (
@@ -176,3 +177,21 @@ def test_robot_state_stale_holds_even_when_holding():
     s.run_until("approach")
     d = s.tick(robot_fresh=False)
     assert d.action == "hold_stale" and d.intent.mode == "hold"
+
+
+def test_stillness_holds_under_body_tracking_noise():
+    # ~1 cm per axis of white noise at 15 Hz (the sim's body tracker): a still palm reads as
+    # still within about a second and a half; one moving at 5 cm/s never does
+    rng = np.random.default_rng(0)
+    det = StillnessDetector(speed_mps=0.02, hold_s=0.5, window_s=1.0)
+    still_at = None
+    for k in range(60):
+        t = k * 66 * MS
+        if det.update(t, np.array([0.5, 0.0, 0.4]) + rng.normal(0.0, 0.009, 3)) and still_at is None:
+            still_at = t * 1e-9
+    assert still_at is not None and 0.5 <= still_at <= 1.6
+    det = StillnessDetector(speed_mps=0.02, hold_s=0.5, window_s=1.0)
+    for k in range(90):
+        t = k * 66 * MS
+        p = np.array([0.5 + 0.05 * t * 1e-9, 0.0, 0.4]) + rng.normal(0.0, 0.009, 3)
+        assert not det.update(t, p)
