@@ -73,7 +73,8 @@ def test_service_publishes_clouds_and_counts_rejected_frames(bus, start_service)
 
 def test_service_on_a_replayed_recording_publishes_clouds(bus, start_service, tmp_path):
     rec = tmp_path / "handover.mcap"
-    syn.write_recording(rec, n_frames=10, seed=5, with_object=True, width=320, height=180)
+    # 40 frames: the first ones may go out before zenoh has linked the test to the service
+    syn.write_recording(rec, n_frames=40, seed=5, with_object=True, width=320, height=180)
     clouds = bus.subscribe("perception/clouds", m.HandObjectClouds, queue=32)
     rgbd = bus.subscribe("camera/rgbd", m.RgbdFrame, queue=32)
     svc = start_service("services.perception.service", "--set", "segmenter=depth", "--set", "source.camera=replay",
