@@ -61,6 +61,41 @@ def subsample(points: np.ndarray, n: int) -> np.ndarray:
     return points[idx]
 
 
+def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray, margin_m: float) -> np.ndarray:
+    """The pushed grasp pose, pulled back so the gripper's palm stops ``margin_m`` short of the object.
+
+    The paper pushes 5 cm past the predicted grasp for a firm grasp. Where the object ends less
+    than that beyond the fingers' base (a banana standing on the palm, grasped near its top),
+    the full push drives the gripper's palm into the object: the giver (HandoverSim's rule)
+    lets go on 0.1 s of such contact while the fingers are still open, and the object falls.
+    Only object points between the fingers count (|x| within the finger width, |y| within
+    the opening), the third nearest of them (two stray depth points tolerated). The result lies
+    on the checked line (between the grasp and ``pushed``), so no new check is needed.
+    """
+    from common.robot import gripper as gr
+
+    pts = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
+    d_push = float(np.linalg.norm(pushed[:3, 3] - grasp[:3, 3]))
+    if not len(pts) or d_push <= 0.0:
+        return pushed
+    R, t = grasp[:3, :3], grasp[:3, 3]
+    local = (pts - t) @ R  # the points in the grasp's hand frame
+    between = (np.abs(local[:, 0]) <= gr.FINGER_WIDTH / 2 + margin_m) & (np.abs(local[:, 1]) <= gr.MAX_WIDTH / 2)
+    ahead = local[between, 2]
+    ahead = ahead[ahead > 0.0]
+    if not len(ahead):
+        return pushed
+    # the third nearest point: two stray depth points (sensor noise) do not cancel the push
+    nearest = float(np.partition(ahead, min(2, len(ahead) - 1))[min(2, len(ahead) - 1)])
+    room = nearest - gr.FINGER_BASE_Z - margin_m  # how far the palm may still advance
+    d = float(np.clip(room, 0.0, d_push))
+    if d >= d_push:
+        return pushed
+    out = pushed.copy()
+    out[:3, 3] = grasp[:3, 3] + (pushed[:3, 3] - grasp[:3, 3]) * (d / d_push)
+    return out
+
+
 @dataclass(frozen=True)
 class Latched:
     grasp_id: int
@@ -167,7 +202,10 @@ class Planner:
         obs = self._observation(now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q)
         decision = self.task.tick(obs)
         if decision.latch_grasp and sel is not None and sel.found:
-            self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, sel.pushed, sel.standoff)
+            pushed = sel.pushed
+            if clouds is not None and sel.grasp is not None:
+                pushed = limit_push(sel.grasp, sel.pushed, np.asarray(clouds.object_points), cfg.push_palm_margin_m)
+            self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, pushed, sel.standoff)
 
         command = self._command(now_ns, decision, sel, clouds, obstacles, T_hand)
         status = self._status(now_ns, decision, sel)
@@ -269,7 +307,10 @@ class Planner:
             mode = "hold"  # nothing to go to this tick: stop rather than guess
         self._seq += 1
         return m.MotionCommand(
-            header=m.Header(stamp_ns=now_ns, seq=self._seq, frame_id="base"),
+            # the camera frame this command was computed from: latency is traced from it
+            header=m.Header(stamp_ns=now_ns, seq=self._seq, frame_id="base",
+                            source_stamp_ns=None if clouds is None else
+                            (clouds.header.source_stamp_ns or clouds.header.stamp_ns)),
             mode=mode,
             target=None if target is None else matrix_to_pose(target),
             retreat=None if retreat is None else matrix_to_pose(retreat),

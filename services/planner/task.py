@@ -66,6 +66,7 @@ class TaskParams:
     drop_dwell_s: float = 0.5
     release_at_drop: bool = True
     grasp_timeout_s: float = 6.0
+    grasp_resume_s: float = 0.3
     recover_timeout_s: float = 4.0
     empty_width_m: float = 0.002
     open_width_m: float = 0.07
@@ -351,6 +352,7 @@ class Memory:
     attempts: int = 0
     grasp_active: bool = False
     grasp_started_ns: int = 0
+    grasp_paused_ns: int | None = None  # a grasp held by Pause/HoldStale since then (may resume)
     grasp_failed: bool = False
     recover_started_ns: int = 0
     latch_grasp: bool = False  # set when a grasp starts: the service freezes the grasp poses
@@ -422,6 +424,14 @@ class TaskModel:
 
         # the grasp in progress ends on success (held and pulled back), on closing on nothing,
         # or on its timeout
+        if mem.grasp_active and mem.grasp_paused_ns is not None and (
+                now - mem.grasp_paused_ns > p.grasp_resume_s * 1e9 or not gripper_open or holding):
+            # held too long by stale inputs, or the fingers had begun to close (control would
+            # reopen them on a new line): the grasp ends as an interrupted one always did
+            mem.grasp_active = False
+            mem.grasp_paused_ns = None
+            mem.grasp_failed = not holding
+            mem.recover_started_ns = now
         if mem.grasp_active:
             timed_out = now - mem.grasp_started_ns > p.grasp_timeout_s * 1e9
             empty = obs.gripper_width_m <= p.empty_width_m and not obs.grasped
@@ -468,12 +478,24 @@ class TaskModel:
         mem.latch_grasp = False
         changed = action.name != mem.action
         if changed:
-            if mem.action == "grasp" and mem.grasp_active:
-                # the grasp was interrupted (stale vision, say): it counts as a failed try
+            if (mem.grasp_active and action.name in ("pause", "hold_stale") and self.params.grasp_resume_s > 0
+                    and w.gripper_open and not w.holding):
+                # stale inputs hold the arm (control brakes the grasp line); a hold shorter than
+                # grasp_resume_s resumes the same latched grasp (control replans the line from
+                # where the arm stopped) instead of counting a failed try: on a loaded machine
+                # a single late robot state (> 20 ms) interrupted most grasps. Only while the
+                # fingers are still open: a line resumed after they began to close would reopen them
+                if mem.grasp_paused_ns is None:
+                    mem.grasp_paused_ns = obs.now_ns
+            elif mem.grasp_active and action.name != "grasp":
+                # the grasp was interrupted for good (the hand went, say): a failed try
                 mem.grasp_active = False
+                mem.grasp_paused_ns = None
                 mem.grasp_failed = not w.holding
                 mem.recover_started_ns = obs.now_ns
             action.enter(mem, w, obs)
+        if action.name == "grasp":
+            mem.grasp_paused_ns = None
         mem.action = action.name
         return Decision(
             action=action.name, intent=action.intent, world=w, attempts=mem.attempts,

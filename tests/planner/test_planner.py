@@ -216,3 +216,22 @@ def test_paper_mode_ik_one_at_a_time_finds_the_same_scene_feasible():
     planner = Planner(PlannerConfig(checks={"ik_mode": "paper"}), checker=chk)
     out, _ = run(planner, 1)
     assert out.selection.found and out.selection.n_ik_ok >= 1
+
+
+def test_push_stops_short_of_the_object_reaching_the_palm():
+    from services.planner.planner import limit_push
+
+    grasp = np.eye(4)
+    pushed = grasp.copy()
+    pushed[2, 3] = 0.05  # the paper's 5 cm along the grasp's z
+    # an object whose near end sits 2 cm beyond the fingers' base: the palm may advance 1 cm
+    z = np.linspace(0.0584 + 0.02, 0.13, 30)
+    obj = np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=1)
+    out = limit_push(grasp, pushed, obj, margin_m=0.01)
+    # (the third nearest point counts: 2 of the 30 points closer than it, ~4 mm)
+    np.testing.assert_allclose(out[:3, 3], [0.0, 0.0, 0.01], atol=0.004)
+    # object far ahead, or beside the fingers, or two stray points: the full push
+    np.testing.assert_allclose(limit_push(grasp, pushed, obj + [0, 0, 0.1], 0.01), pushed)
+    np.testing.assert_allclose(limit_push(grasp, pushed, obj + [0.05, 0, 0], 0.01), pushed)
+    stray = np.concatenate([obj + [0, 0, 0.1], [[0, 0, 0.06], [0, 0.01, 0.061]]])
+    np.testing.assert_allclose(limit_push(grasp, pushed, stray, 0.01), pushed)

@@ -162,7 +162,12 @@ def test_stale_vision_during_grasp_aborts_it_but_not_once_held():
     s.run_until("approach")
     s.tick(standoff_pos_err_m=0.01, standoff_rot_err_rad=0.05)
     assert s.tick(vision_fresh=False).action == "pause"
-    d = s.tick(vision_fresh=False)
+    # a short hold resumes the same grasp, no new attempt
+    d = s.tick(vision_fresh=True)
+    assert d.action == "grasp" and d.attempts == 1
+    assert s.tick(vision_fresh=False).action == "pause"
+    for _ in range(6):  # held past grasp_resume_s (0.3 s)
+        d = s.tick(vision_fresh=False)
     assert d.action == "recover"  # the interrupted grasp counts as failed: back off, open
 
     s = Sim()
@@ -195,3 +200,20 @@ def test_stillness_holds_under_body_tracking_noise():
         t = k * 66 * MS
         p = np.array([0.5 + 0.05 * t * 1e-9, 0.0, 0.4]) + rng.normal(0.0, 0.009, 3)
         assert not det.update(t, p)
+
+
+def test_a_hold_after_the_fingers_began_to_close_does_not_resume_the_grasp():
+    s = Sim()
+    s.run_until("approach")
+    assert s.tick(standoff_pos_err_m=0.01, standoff_rot_err_rad=0.05).action == "grasp"
+    s.tick(gripper_width_m=0.05)  # closing
+    assert s.tick(gripper_width_m=0.05, robot_fresh=False).action == "hold_stale"
+    d = s.tick(gripper_width_m=0.05, robot_fresh=True)
+    assert d.action != "grasp"  # not a new grasp line (it would reopen the fingers)
+    # and an object held through a hold is pulled back, not regrasped
+    s = Sim()
+    s.run_until("approach")
+    s.tick(standoff_pos_err_m=0.01, standoff_rot_err_rad=0.05)
+    s.tick(gripper_width_m=0.03, grasped=True)
+    assert s.tick(gripper_width_m=0.03, grasped=True, robot_fresh=False).action == "hold_stale"
+    assert s.tick(gripper_width_m=0.03, grasped=True, robot_fresh=True).action == "retreat"
