@@ -6,7 +6,7 @@ grasping, planner, control and the recorder, exactly as `handover demo` starts t
 `test_pipeline_runs_end_to_end` checks that data flows through every stage: an episode starts
 and ends with a verdict, clouds, grasps and motion commands carry the camera's source stamp,
 the arm is commanded, and the recording holds every channel and replays. The stronger
-`test_handover_succeeds` (the robot actually takes the object) does not pass yet on this
+`test_handover_succeeds` (the robot actually takes the object) passes only in some runs on this
 2-core machine (see README, "Not done yet") and runs only with HANDOVER_E2E_SUCCESS=1.
 """
 
@@ -71,7 +71,7 @@ def test_pipeline_runs_end_to_end(bus, zenoh_config_file, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("HANDOVER_E2E_SUCCESS") != "1",
-                    reason="the simulated handover does not succeed yet on this machine; HANDOVER_E2E_SUCCESS=1 runs it")
+                    reason="the simulated handover succeeds only in some runs on this machine; HANDOVER_E2E_SUCCESS=1 runs it")
 def test_handover_succeeds(bus, zenoh_config_file, tmp_path):
     stack, res, rec = _episode(bus, zenoh_config_file, tmp_path)
     assert res.success, f"episode failed: {res}\n{_logs(tmp_path)}"
