@@ -141,7 +141,7 @@ class SimBusBackend(RobotBackend):
                                         speed=req.speed, force=req.force))
 
     def close(self) -> None:
-        pass
+        """Nothing to release: the bus belongs to the service, which closes it."""
 
 
 # ------------------------------------------------------------------------------------- real arms

@@ -49,7 +49,7 @@ class _Counts:
         self.future_stamp_max_ms = max(self.future_stamp_max_ms, ahead_ms)
 
     def latency_ms(self, value: float) -> None:
-        pass
+        """Latencies are the service's to report; offline ticks (bench, tests) drop them."""
 
 
 def subsample(points: np.ndarray, n: int) -> np.ndarray:
