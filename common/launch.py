@@ -248,7 +248,8 @@ class Stack:
     PIPELINE = ("perception", "grasping", "planner", "control")
 
     def __init__(self, bus: Bus, run_dir: Path, zenoh_config: str | None,
-                 extra: dict[str, list[str]] | None = None, record: Path | None = None, quiet: bool = False):
+                 extra: dict[str, list[str]] | None = None, record: Path | None = None, quiet: bool = False,
+                 record_keys: list[str] | None = None):
         self.bus = bus
         self.extra = extra or {}
         self.quiet = quiet
@@ -265,7 +266,9 @@ class Stack:
         self._lock = threading.Lock()
         names = list(self.PIPELINE)
         if record is not None:
-            self.sup.add("recorder", [sys.executable, "-m", "common.cli", "record", "-o", str(record)], restart=False)
+            keys = ["--keys", *record_keys] if record_keys else []
+            self.sup.add("recorder", [sys.executable, "-m", "common.cli", "record", "-o", str(record), *keys],
+                         restart=False)
             names.append("recorder")
         for n in self.PIPELINE:
             self.sup.add(n, service_command(n, True, self.extra.get(n)))
@@ -309,8 +312,10 @@ class Stack:
 
     def episode(self, scenario: str, seed: int, obj: str | None, timeout_s: float) -> DemoResult:
         self.episodes.drain()
+        # the sim waits for its links to the pipeline before the episode starts (SimConfig.wait_for)
+        wait = ["--set", "wait_for=" + json.dumps(list(self.PIPELINE))]
         sim_cmd = service_command("sim", True, ["--scenario", scenario, "--seed", str(seed), "--episodes", "1"]
-                                  + (["--object", obj] if obj else []) + self.extra.get("sim", []))
+                                  + (["--object", obj] if obj else []) + wait + self.extra.get("sim", []))
         self.sup.procs.pop("sim", None)
         sim = self.sup.add("sim", sim_cmd, restart=False)
         t0 = time.monotonic()

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -260,7 +261,11 @@ def run_service(
     parser: argparse.ArgumentParser | None = None,
     extra_from_args: callable = None,
 ) -> int:
-    """CLI entry point of a daemon: parse flags, open the bus, run until SIGINT/SIGTERM."""
+    """CLI entry point of a daemon: parse flags, open the bus, run until SIGINT/SIGTERM.
+
+    Returns an exit code only when the daemon never started (bad flags, bad config, no bus);
+    after a run it ends the process itself (``os._exit``, see the end).
+    """
     parser = parser or build_arg_parser(service_cls)
     args = parser.parse_args(argv)
     try:
@@ -286,9 +291,17 @@ def run_service(
 
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
+        code = 0
         try:
             service.run()
         except HandoverError as exc:
             log.error("%s", exc)
-            return 1
-    return 0
+            code = 1
+    # The service has torn down and the session is closed. What is left is the interpreter's own
+    # teardown, a garbage collection of every module (torch, MuJoCo, the caches) that took 2-3 s
+    # for perception under load, past the 1 s a stopping daemon has (systemd, the supervisor).
+    # Nothing of ours is left to flush but the log and the standard streams.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -226,6 +226,13 @@ class SphereModel:
         p = np.array([poses[f][:3, 3] for f in self.frames])[self.frame_of_sphere]
         return np.einsum("sij,sj->si", R, self.local_centers) + p, self.radii
 
+    def points_batch(self, Q: np.ndarray) -> np.ndarray:
+        """Sphere centres then link-sphere centres, (N, S + F, 3), in base: the forward kinematics
+        the batch checks below share. Compute it once and pass it as ``pts=`` to each of them
+        when one configuration set gets several checks (the planner's validity test runs all
+        three; the FK is most of each one's cost)."""
+        return self._points_batch(Q)
+
     def _points_batch(self, Q: np.ndarray) -> np.ndarray:
         """Sphere centres then link-sphere centres, (N, S + F, 3), in base."""
         kin = self.kin
@@ -265,7 +272,7 @@ class SphereModel:
         return float(np.min(d - radii))
 
     def signed_distance_batch(self, Q: np.ndarray, points: np.ndarray | PointIndex,
-                              workers: int = 1) -> np.ndarray:
+                              workers: int = 1, pts: np.ndarray | None = None) -> np.ndarray:
         """Clearance (N,) for each configuration of Q (N, 7); see signed_distance.
 
         Exact, but computed coarse to fine: one nearest-point query per link bounding sphere
@@ -274,7 +281,7 @@ class SphereModel:
         configuration get a query of their own (typically a third of them).
         """
         index = _as_index(points)
-        both = self._points_batch(Q)
+        both = self._points_batch(Q) if pts is None else pts
         n, s = both.shape[0], self.num_spheres
         if len(index) == 0:
             return np.full(n, np.inf)
@@ -314,9 +321,9 @@ class SphereModel:
         gap = np.linalg.norm(centers[a] - centers[b], axis=1) - self._pair_radius
         return bool(np.any(gap < margin))
 
-    def self_collision_batch(self, Q: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    def self_collision_batch(self, Q: np.ndarray, margin: float = 0.0, pts: np.ndarray | None = None) -> np.ndarray:
         """(N,) self_collision for each configuration of Q (N, 7)."""
-        both = self._points_batch(Q)
+        both = self._points_batch(Q) if pts is None else pts
         centers, links = both[:, : self.num_spheres], both[:, self.num_spheres:]
         a, b = self._link_pairs[:, 0], self._link_pairs[:, 1]
         # Link bounding spheres first: only overlapping link pairs get their sphere pairs checked.
@@ -346,8 +353,9 @@ class SphereModel:
         return float(np.min(table.signed_distance(centers[keep]) - radii[keep]))
 
     def table_distance_batch(self, Q: np.ndarray, table: Box,
-                             skip_links: tuple[str, ...] = ("link0",)) -> np.ndarray:
+                             skip_links: tuple[str, ...] = ("link0",), pts: np.ndarray | None = None) -> np.ndarray:
         """(N,) table_distance for each configuration of Q (N, 7)."""
         keep = self._moving(skip_links)
-        centers = self.spheres_batch(Q)[:, keep]
+        both = self._points_batch(Q) if pts is None else pts
+        centers = both[:, : self.num_spheres][:, keep]
         return (table.signed_distance(centers) - self.radii[keep]).min(axis=1)

@@ -32,10 +32,12 @@ class RmpConfig(_Cfg):
     target_metric_far: float = Field(default=10.0, gt=0, description="attractor metric weight far from the target")
     target_metric_near: float = Field(default=30.0, ge=0, description="extra attractor weight added near the target (priority over posture when close)")
     target_metric_radius: float = Field(default=0.1, gt=0, description="radius (m) of the Gaussian that adds target_metric_near")
-    # --- orientation: two axis attractors (hand z = approach, hand y = finger closing axis)
-    axis_gain: float = Field(default=10.0, ge=0, description="axis attractor acceleration scale (1/s^2 on unit vectors)")
+    # --- orientation: two axis attractors (hand z = approach, hand y = finger closing axis).
+    # 30 / 20 (terminal axis speed 1.5 /s): a 1.2 rad turn to a handover standoff takes 1.0 s
+    # instead of the 2.2 s of 10 / 15, so the hand frame no longer lags the position by seconds
+    axis_gain: float = Field(default=30.0, ge=0, description="axis attractor acceleration scale (1/s^2 on unit vectors)")
     axis_softness: float = Field(default=0.1, gt=0, description="axis error (unit-vector distance) below which the axis attractor turns into a spring")
-    axis_damping: float = Field(default=15.0, ge=0, description="axis attractor damping (1/s)")
+    axis_damping: float = Field(default=20.0, ge=0, description="axis attractor damping (1/s)")
     axis_metric: float = Field(default=8.0, ge=0, description="axis attractor metric weight (each of the two axes)")
     # --- collision avoidance against obstacle points and the table, RMP2: 800 exp(-d/0.01)
     collision_gain: float = Field(default=800.0, ge=0, description="repulsion acceleration (m/s^2) at contact")
@@ -101,7 +103,7 @@ class GraspLineConfig(_Cfg):
     speed_scale: float = Field(default=0.25, gt=0, le=1.0, description="nominal joint speed on the line, fraction of the scaled velocity limit")
     close_width: float = Field(default=0.0, ge=0, le=0.08, description="grasp target width (m)")
     close_force: float = Field(default=40.0, ge=0, le=140.0, description="grasp force (N)")
-    close_speed: float = Field(default=0.1, gt=0, le=0.2, description="finger speed (m/s)")
+    close_speed: float = Field(default=0.2, gt=0, le=0.2, description="finger speed (m/s); the Franka Hand's fastest, because HandoverSim's giver lets go 0.1 s after the object first touches the robot, closed or not")
     close_timeout_s: float = Field(default=1.5, gt=0, description="time allowed for the fingers to close before retreating anyway")
     settle_s: float = Field(default=0.3, ge=0, description="finger width must stay still this long to count as closed")
     max_ik_error_m: float = Field(default=0.005, gt=0, description="IK position error (m) above which the line is refused")

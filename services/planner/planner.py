@@ -21,12 +21,12 @@ pose `Recover` backs off to when the gripper closed on nothing.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from common import messages as m
-from common.geometry import invert, matrix_to_pose, pose_to_matrix
+from common.geometry import matrix_to_pose, pose_to_matrix
 from common.robot.gripper import HAND_TCP_OFFSET
 from services.planner.config import PlannerConfig
 from services.planner.select import RobotChecker, Selection, clear_pose, pose_error, select_grasp
@@ -68,9 +68,10 @@ def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray,
     than that beyond the fingers' base (a banana standing on the palm, grasped near its top),
     the full push drives the gripper's palm into the object: the giver (HandoverSim's rule)
     lets go on 0.1 s of such contact while the fingers are still open, and the object falls.
-    Only object points between the fingers count (|x| within the finger width, |y| within
-    the opening), the third nearest of them (two stray depth points tolerated). The result lies
-    on the checked line (between the grasp and ``pushed``), so no new check is needed.
+    Object points in front of the palm's face count (|x| and |y| within its extent plus the
+    margin: an object end offset from the fingers still meets the palm), the third nearest of
+    them (two stray depth points tolerated). The result lies on the checked line (between the
+    grasp and ``pushed``), so no new check is needed.
     """
     from common.robot import gripper as gr
 
@@ -80,7 +81,8 @@ def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray,
         return pushed
     R, t = grasp[:3, :3], grasp[:3, 3]
     local = (pts - t) @ R  # the points in the grasp's hand frame
-    between = (np.abs(local[:, 0]) <= gr.FINGER_WIDTH / 2 + margin_m) & (np.abs(local[:, 1]) <= gr.MAX_WIDTH / 2)
+    between = ((np.abs(local[:, 0]) <= gr.PALM_HALF_EXTENTS[0] + margin_m)
+               & (np.abs(local[:, 1]) <= gr.PALM_HALF_EXTENTS[1] + margin_m))
     ahead = local[between, 2]
     ahead = ahead[ahead > 0.0]
     if not len(ahead):
@@ -144,6 +146,8 @@ class Planner:
         self.latched: Latched | None = None
         self._last_status: tuple | None = None
         self._rrt_path: tuple[tuple[int, bool], np.ndarray] | None = None
+        self._found: tuple[Selection, int] | None = None  # the last feasible choice and when
+        self.held = False  # this tick approaches the last feasible choice, not a freshly checked one
         self._seq = 0
 
     # -- freshness --
@@ -192,16 +196,25 @@ class Planner:
             poses, scores, ids = self._smoothed_set(now_ns, grasps, clouds)
             sel = select_grasp(poses, scores, self.prev_standoff, self.home_hand, self.weights, ids=ids,
                                prev_key=self.prev_key, checker=self.checker)
-            if sel.found:
-                self.prev_standoff, self.prev_key = sel.standoff, sel.key
-            else:
+            if not sel.found:
                 for reason, n in sel.rejected.items():
                     self.metrics.count(f"rejected_{reason}", n)
+            if not sel.found or sel.key != self.prev_key:
+                # the previous choice failed its checks this tick: hold it briefly rather than
+                # drop to tracking or switch to another grasp (see _hold_choice)
+                held = self._hold_choice(now_ns, sel, clouds)
+                if held is not sel and sel.found:
+                    self.metrics.count("switch_deferred")
+                sel = held
+            if sel.found and sel.n_checked != -1:
+                self.prev_standoff, self.prev_key = sel.standoff, sel.key
+                self._found = (sel, now_ns)
+        self.held = sel is not None and sel.found and sel.n_checked == -1
         self.selection = sel
 
         obs = self._observation(now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q)
         decision = self.task.tick(obs)
-        if decision.latch_grasp and sel is not None and sel.found:
+        if decision.latch_grasp and sel is not None and sel.found and not self.held:
             pushed = sel.pushed
             if clouds is not None and sel.grasp is not None:
                 pushed = limit_push(sel.grasp, sel.pushed, np.asarray(clouds.object_points), cfg.push_palm_margin_m)
@@ -211,53 +224,74 @@ class Planner:
         status = self._status(now_ns, decision, sel)
         return TickResult(command, status, decision, sel, fresh)
 
+    def _hold_choice(self, now_ns: int, other: Selection, clouds: m.HandObjectClouds) -> Selection:
+        """The previous choice failed its checks this tick: keep approaching it, briefly.
+
+        The checks fail transiently while the arm moves in (a joint-space line that grazes the
+        hand's clearance by a millimetre of depth noise, an RRT out of time, the tick's budget
+        spent before the chosen grasp was reached, the grasp missing from one message). Dropping
+        to the tracking pose for that tick, or switching to the next grasp in cost order (often
+        the same grasp flipped, a half turn of the wrist away), throws the arm 10-20 cm and a
+        radian back and restarts the approach, which then never converges (measured: the choice
+        changed every 0.3-0.5 s and the arm never came within 2 cm of a standoff). So for
+        ``keep_choice_s`` after it last passed, the last feasible choice is kept where it was (not
+        carried with the palm: its pose from body tracking is far noisier than half a second of
+        hand motion); ``other`` (a different feasible grasp, or the failed selection) is taken
+        only after that. Safety is unchanged: control still avoids the hand points, and no grasp
+        starts from a held choice (its standoff error is not reported; see `_observation`).
+        """
+        if (self._found is None or now_ns - self._found[1] > self.config.keep_choice_s * 1e9
+                or self._found[0].key != self.prev_key):
+            return other
+        old = self._found[0]
+        self.metrics.count("held_choice")
+        return replace(old, path=None, path_kind="held", n_checked=-1, rejected=dict(other.rejected))
+
     def _smoothed_set(self, now_ns: int, grasps: m.GraspSet, clouds: m.HandObjectClouds):
         """The grasp set as selection sees it: smoothed per grasp id, plus the remembered choice.
 
-        - Positions are low-passed per id in the palm frame (``pose_memory``): the refinement
+        - Positions are low-passed per id in the base frame (``pose_memory``): the refinement
           moves each grasp by up to 2 cm a frame to explore, which would shake the standoff the
-          robot tracks and the cost (by ~0.04 on the home term); in the palm frame the filter
-          does not lag behind a moving hand. Rotations are taken as they come (the refinement
-          does not perturb them).
+          robot tracks and the cost (by ~0.04 on the home term). Rotations are taken as they come
+          (the refinement does not perturb them). Not in the palm frame: the palm pose from body
+          tracking jumps by ~2 cm and ~20 degrees from frame to frame (measured in the sim), and a
+          filter in its frame would carry those jumps into grasps that are steady in base (the
+          grasping service refines in base, as the paper does).
         - Scores are low-passed per id (``score_memory``).
         - The grasping service publishes its best 100 of a larger refined set, so the chosen
           grasp can drop out of one message and come back in the next: it stays a candidate
-          for ``keep_missing_s`` after it was last seen, carried with the palm, re-checked like
-          any other.
+          for ``keep_missing_s`` after it was last seen, where it was, re-checked like any other.
         """
         w, cfg = self.weights, self.config
-        palm = pose_to_matrix(clouds.palm)
-        palm_inv = invert(palm)
-        poses = np.asarray(grasps.poses, dtype=np.float64)
+        poses = np.array(grasps.poses, dtype=np.float64)
         raw = np.asarray(grasps.scores, dtype=np.float64)
         ids = np.asarray(grasps.ids, dtype=np.int64)
-        local = palm_inv[None] @ poses
         scores = raw.copy()
         tracks = {}
         for r, gid in enumerate(ids.tolist()):
             old = self._tracks.get(gid)
             if old is not None:
-                local[r, :3, 3] = cfg.pose_memory * old[0][:3, 3] + (1.0 - cfg.pose_memory) * local[r, :3, 3]
+                poses[r, :3, 3] = cfg.pose_memory * old[0][:3, 3] + (1.0 - cfg.pose_memory) * poses[r, :3, 3]
                 scores[r] = w.score_memory * old[1] + (1.0 - w.score_memory) * raw[r]
-            tracks[gid] = (local[r], scores[r], now_ns)
+            tracks[gid] = (poses[r], scores[r], now_ns)
         chosen = None if self.prev_key is None else self.prev_key[0]
         if chosen is not None and chosen not in tracks and chosen in self._tracks:
-            old_local, old_score, seen_ns = self._tracks[chosen]
+            old_pose, old_score, seen_ns = self._tracks[chosen]
             if now_ns - seen_ns <= cfg.keep_missing_s * 1e9:
-                tracks[chosen] = (old_local, old_score, seen_ns)
-                local = np.concatenate([local, old_local[None]])
+                tracks[chosen] = (old_pose, old_score, seen_ns)
+                poses = np.concatenate([poses, old_pose[None]])
                 scores = np.concatenate([scores, [old_score]])
                 ids = np.concatenate([ids, [chosen]])
                 self.metrics.count("kept_missing_grasp")
         self._tracks = tracks  # only this set's ids (and a missing choice): bounded
-        return palm[None] @ local, scores, ids
+        return poses, scores, ids
 
     def _observation(self, now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q):
         standoff = None
         if self.task.mem.grasp_active and self.latched is not None:
             standoff = self.latched.standoff
-        elif sel is not None and sel.found:
-            standoff = sel.standoff
+        elif sel is not None and sel.found and not self.held:
+            standoff = sel.standoff  # a held choice has no standoff error: no grasp starts from it
         s_err = r_err = retreat_err = drop_err = home_err = None
         if T_hand is not None:
             if standoff is not None:
@@ -282,7 +316,9 @@ class Planner:
         mode, target, retreat, path, grasp_id = intent.mode, None, None, None, None
         if intent.target == "standoff" and sel is not None and sel.found:
             target, grasp_id = sel.standoff, sel.grasp_id
-            if sel.path_kind == "rrt":
+            if sel.path_kind == "held" and self._rrt_path is not None and self._rrt_path[0] == sel.key:
+                mode, path = "follow_path", self._rrt_path[1]  # keep following the checked path
+            elif sel.path_kind == "rrt":
                 # the straight line is blocked: follow the checked path, the same one every tick
                 # while it stays blocked, so control is not handed a new random path each time
                 if self._rrt_path is None or self._rrt_path[0] != sel.key:

@@ -50,10 +50,12 @@ the printed text cannot be taken literally:
      (the arm and hand spheres of `common.robot.collision.SphereModel`), ``table_clearance_m``
      from the table and is free of self-collision; the open gripper at the grasp pose does not
      touch the hand points (`gripper_collision`).
-  3. A collision-free joint path from the current configuration to the standoff, with the
-     standoff clearance along it (or, when the arm is already nearer the hand than that, never
+  3. A collision-free joint path from the current configuration to the standoff, with
+     ``path_clearance_m`` (3 cm) along it (or, when the arm is already nearer the hand than that, never
      nearer than it is): the straight line first, RRT-Connect (`common.robot.paths`) only when
-     the line is blocked (at most ``max_rrt_per_tick`` per tick, each within ``rrt_time_s``).
+     the line is blocked (at most ``max_rrt_per_tick`` per tick, each within ``rrt_time_s``; a
+     candidate whose RRT failed gets only the straight line for ``rrt_backoff_ticks`` ticks, so
+     the next candidates get the tick's budget).
   4. A collision-free Cartesian line from the standoff to the grasp, walked at ``line_step_m``
      spacing, keeping the smaller ``line_clearance_m`` (1.5 cm) from the hand; then the push
      beyond the grasp, as far as ``push_m`` while it keeps that clearance (ours: a full 5 cm
@@ -261,9 +263,11 @@ class CheckParams:
     line_step_m: float = 0.015
     ik_mode: IKMode = "batched"
     paper_ik_time_s: float = 0.005
+    path_clearance_m: float = 0.03
     path_step_rad: float = 0.04
     rrt_time_s: float = 0.05
     max_rrt_per_tick: int = 1
+    rrt_backoff_ticks: int = 5
     max_checked: int = 64
     ik_pos_tol_m: float = 1e-3
     ik_rot_tol_rad: float = 1e-2
@@ -381,6 +385,7 @@ class RobotChecker:
                              np.array([(x1 - x0) / 2, (y1 - y0) / 2, 0.02]))
         self._seeds: dict[tuple[int, bool], np.ndarray] = {}
         self._fails: dict[tuple[int, bool], int] = {}
+        self._rrt_backoff: dict[tuple[int, bool], int] = {}  # key -> ticks left without RRT
         self.last_ik_s = 0.0
         self._rng = np.random.default_rng(0)
         self.bank = SeedBank()
@@ -437,13 +442,22 @@ class RobotChecker:
         return np.asarray(self.spheres.signed_distance_batch(Q, self.index), dtype=np.float64).reshape(len(Q))
 
     def valid(self, Q: np.ndarray, clearance: float) -> np.ndarray:
-        """(K,) within the joint limits, ``clearance`` from the hand, off the table, no self-collision."""
+        """(K,) within the joint limits, ``clearance`` from the hand, off the table, no self-collision.
+
+        One forward kinematics pass serves the three sphere tests (RRT-Connect calls this one
+        configuration at a time, where the FK is most of the cost).
+        """
         Q = np.asarray(Q, dtype=np.float64).reshape(-1, 7)
-        ok = self.kin.limits.within(Q) & (self.clearance(Q) >= clearance)
+        ok = self.kin.limits.within(Q)
+        if not ok.any():
+            return ok
+        pts = self.spheres.points_batch(Q)
+        if len(self.hand):
+            ok &= self.spheres.signed_distance_batch(Q, self.index, pts=pts) >= clearance
         if self.table is not None and ok.any():
-            ok &= self.spheres.table_distance_batch(Q, self.table) >= self.p.table_clearance_m
+            ok &= self.spheres.table_distance_batch(Q, self.table, pts=pts) >= self.p.table_clearance_m
         if ok.any():
-            ok &= ~self.spheres.self_collision_batch(Q)
+            ok &= ~self.spheres.self_collision_batch(Q, pts=pts)
         return ok
 
     def ik_batch(self, targets: np.ndarray, keys: list[tuple[int, bool]]) -> tuple[np.ndarray, np.ndarray]:
@@ -508,12 +522,12 @@ class RobotChecker:
     def joint_path(self, q_goal: np.ndarray, rrt_left: int, slack: float = 0.0) -> tuple[np.ndarray | None, str]:
         """Straight line first; RRT-Connect if blocked and allowed. (path, kind) or (None, reason).
 
-        The path keeps the standoff clearance from the hand, or, when the arm is already closer
+        The path keeps ``path_clearance_m`` from the hand, or, when the arm is already closer
         than that (tracking a hand that came nearer), never gets closer than it is now.
         """
         from common.robot import paths
 
-        need = self.p.standoff_clearance_m - slack
+        need = self.p.path_clearance_m - slack
         if len(self.hand):
             need = max(0.0, min(need, float(self.clearance(self.q[None])[0]) - 0.005))
         checker = _Validity(self, need)
@@ -612,6 +626,10 @@ class RobotChecker:
             order = order[far]
 
         n_ik_ok, checked, rrt_left = 0, 0, self.p.max_rrt_per_tick
+        # a candidate whose RRT just failed gets only the straight line for a few ticks: the
+        # cheapest candidate is checked first every tick, and re-running its failing RRT would
+        # spend every tick's budget on it (seen: 13 s of tracking, one RRT failure a tick)
+        self._rrt_backoff = {k: n - 1 for k, n in self._rrt_backoff.items() if n > 1}
         # the tick's time budget: past it, no RRT is started and no further candidate is checked
         # (the loop must publish at 15 Hz; the next tick goes on from the cheapest candidates)
         t_end = time.perf_counter() + self.p.tick_budget_s
@@ -663,7 +681,11 @@ class RobotChecker:
                 line, pushed = walked
                 if time.perf_counter() > t_end:
                     rrt_left = 0
-                path, kind = self.joint_path(q_s, rrt_left, slack)
+                backoff = keys[i] in self._rrt_backoff
+                path, kind = self.joint_path(q_s, 0 if backoff else rrt_left, slack)
+                if path is None and not backoff and rrt_left > 0:
+                    rrt_left -= 1  # an RRT ran and failed
+                    self._rrt_backoff[keys[i]] = self.p.rrt_backoff_ticks + 1  # counted down from the next tick
                 if kind == "rrt":
                     rrt_left -= 1
                 if path is None:

@@ -119,6 +119,12 @@ class SimConfig(ServiceConfig):
     object_mass: float = Field(default=0.2, gt=0, description="mass (kg) for --object PATH meshes")
     episodes: int = Field(default=0, ge=0, description="run this many episodes (seeds seed, seed+1, ...), then exit; 0 = forever")
     episode_gap_s: float = Field(default=1.0, ge=0, description="sim seconds between an episode's end and the next reset")
+    wait_for: list[str] = Field(
+        default_factory=list,
+        description="services whose health tokens must be visible before the first episode starts, e.g. "
+        "[\"planner\",\"control\"]: a sim started beside running services needs a moment to link to each peer, and "
+        "an episode start sent before that is lost for it (the planner would never reset its task)")
+    wait_for_s: float = Field(default=15.0, gt=0, description="give up waiting for wait_for after this many seconds (and say so)")
     rtf: float = Field(default=1.0, gt=0, le=1.0, description="requested real-time factor (never faster than 1)")
     timestep: float = Field(default=0.001, ge=0.0005, le=0.002, description="physics step (s)")
     clock_hz: float = Field(default=250.0, ge=250, le=1000, description="clock publish rate (sim time)")

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.keys import TOPICS
 from services.sim.scenario import list_scenarios, load_scenario
 
 HANDOVERSIM_LIMIT_S = 13.0
@@ -128,14 +129,20 @@ def print_report(summary: dict, label: str) -> None:
 
 
 def run_suite(scenarios: list[str], trials: int, profile: dict[str, list[str]], label: str, timeout: float,
-              run_dir: Path, zenoh_config: str | None, cell: str, first_seed: int) -> dict:
+              run_dir: Path, zenoh_config: str | None, cell: str, first_seed: int, record: bool = False) -> dict:
     from common.bus import Bus
     from common.launch import Stack
 
     episodes: list[dict] = []
     rtfs: list[float] = []
     with Bus.open(zenoh_config, cell) as bus:
-        stack = Stack(bus, run_dir / label, zenoh_config, extra=profile)
+        mcap = run_dir / label / "eval.mcap" if record else None
+        if mcap is not None:
+            print(f"[{label}] recording every episode to {mcap}", file=sys.stderr)
+        # everything but the camera images (8 MB/s of the sim's 2 cores): enough to replay the
+        # robot's commands into a fresh world and to read every decision (resim, diagnosis)
+        keys = [k for k in TOPICS if k != "camera/rgbd"] + ["metrics/**"]
+        stack = Stack(bus, run_dir / label, zenoh_config, extra=profile, record=mcap, record_keys=keys)
         try:
             total = len(scenarios) * trials
             k = 0
@@ -172,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=300.0, help="wall seconds per episode before giving up")
     p.add_argument("--runs", default="runs", help="logs under runs/eval-<stamp>/")
     p.add_argument("--rtf", type=float, default=None, help="sim real-time factor (default: handover demo's)")
+    p.add_argument("--record", action="store_true",
+                   help="record every episode to runs/eval-<stamp>/<profile>/eval.mcap (for replay and failure analysis; costs CPU)")
     p.add_argument("--cell", default="cell0")
     p.add_argument("--zenoh-config", metavar="FILE.json5")
     args = p.parse_args(argv)
@@ -186,12 +195,12 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = Path(args.runs) / time.strftime("eval-%Y%m%d-%H%M%S")
     sim = {"sim": ["--rtf", str(args.rtf or DEFAULT_RTF)]}
     ours = run_suite(scenarios, args.trials, sim, "ours", args.timeout, run_dir, args.zenoh_config, args.cell,
-                     args.first_seed)
+                     args.first_seed, args.record)
     print_report(ours, "ours")
     out = {"suite": args.suite, "trials": args.trials, **ours}
     if args.compare == "paper":
         paper = run_suite(scenarios, args.trials, {**PAPER_PROFILE, **sim}, "paper", args.timeout, run_dir, args.zenoh_config,
-                          args.cell, args.first_seed)
+                          args.cell, args.first_seed, args.record)
         print_report(paper, "paper")
         print("\nours / paper:")
         for key in ("success_rate", "median_time_s", "latency_p50_ms", "hand_contact_rate"):

@@ -213,7 +213,31 @@ class SimService(Service):
         self.width, self.height = w, h
         self.intrinsics = intrinsics_from_fovy(w, h, self.cfg.camera.fovy_deg)
         self.render = RenderWorker(self._finish_frame) if self.cfg.camera.enabled else None
+        self._wait_for_services()
         self._start_episode()
+
+    def _wait_for_services(self) -> None:
+        """Block until the health tokens of ``wait_for`` are visible (links to those peers are up).
+
+        In peer mode a new process learns the others by gossip and opens a link to each; a
+        message published before the link to a subscriber exists is not delivered to it. The
+        episode's "start" is sent once, so a planner that missed it would carry the last
+        episode's task (seen: 29 s stuck in "drop"). A token is declared over the same link as
+        the subscriptions, so once it is visible the subscriptions are too.
+        """
+        want = set(self.cfg.wait_for)
+        if not want:
+            return
+        t_end = time.monotonic() + self.cfg.wait_for_s
+        live: set[str] = set()
+        while time.monotonic() < t_end and not self.stop_event.is_set():
+            live = set(self.bus.live_services(timeout=0.3))
+            if want <= live:
+                time.sleep(0.1)  # declarations that trail the token on the link
+                return
+            time.sleep(0.05)
+        log.warning("starting without %s: their health tokens did not show within %.0f s",
+                    sorted(want - live), self.cfg.wait_for_s)
 
     def teardown(self) -> None:
         if self.render is not None:

@@ -161,7 +161,25 @@ def test_blocked_straight_line_needs_rrt(shared_checker):
     path, kind = chk.joint_path(q_s[0], rrt_left=1)
     if path is not None:  # RRT-Connect may or may not get around within its limit
         assert kind == "rrt"
-        assert np.all(chk.valid(path, chk.p.standoff_clearance_m))
+        assert np.all(chk.valid(path, chk.p.path_clearance_m))
+
+
+def test_a_failed_rrt_is_not_rerun_on_the_next_ticks(shared_checker, monkeypatch):
+    chk = shared_checker
+    c = make_candidates(scene.grasp_poses()[0][None], [0.9], None, PlannerConfig().weights())
+    chk.update(np.asarray(chk.kin.limits.q_home, float), np.zeros((0, 3)))
+    rrt_allowed = []
+
+    def blocked(q_goal, rrt_left, slack=0.0):  # the straight line and any RRT fail
+        rrt_allowed.append(rrt_left > 0)
+        return None, "path_blocked"
+
+    monkeypatch.setattr(chk, "joint_path", blocked)
+    for _ in range(chk.p.rrt_backoff_ticks + 2):
+        rep = chk.check(c, np.array([0]))
+        assert rep.feasible is None and rep.rejected.get("path_blocked") == 1, rep.rejected
+    # one RRT, then the straight line only for rrt_backoff_ticks ticks, then an RRT again
+    assert rrt_allowed == [True] + [False] * chk.p.rrt_backoff_ticks + [True]
 
 
 def test_push_stops_short_of_a_hand_behind_the_object(shared_checker):
@@ -230,8 +248,46 @@ def test_push_stops_short_of_the_object_reaching_the_palm():
     out = limit_push(grasp, pushed, obj, margin_m=0.01)
     # (the third nearest point counts: 2 of the 30 points closer than it, ~4 mm)
     np.testing.assert_allclose(out[:3, 3], [0.0, 0.0, 0.01], atol=0.004)
-    # object far ahead, or beside the fingers, or two stray points: the full push
+    # an object end beside the fingers but still in front of the palm stops the push too
+    out = limit_push(grasp, pushed, obj + [0.03, 0.06, 0], margin_m=0.01)
+    np.testing.assert_allclose(out[:3, 3], [0.0, 0.0, 0.01], atol=0.004)
+    # object far ahead, or clear of the palm, or two stray points: the full push
     np.testing.assert_allclose(limit_push(grasp, pushed, obj + [0, 0, 0.1], 0.01), pushed)
     np.testing.assert_allclose(limit_push(grasp, pushed, obj + [0.05, 0, 0], 0.01), pushed)
     stray = np.concatenate([obj + [0, 0, 0.1], [[0, 0, 0.06], [0, 0.01, 0.061]]])
     np.testing.assert_allclose(limit_push(grasp, pushed, stray, 0.01), pushed)
+
+
+def test_a_choice_failing_its_checks_is_held_briefly_and_never_grasped(planner, monkeypatch):
+    from services.planner.select import CheckReport
+
+    out, t = run(planner, 14)
+    assert out.decision.action == "approach"
+    chosen, q_s = out.selection.key, out.selection.q_standoff
+    standoff = out.selection.standoff.copy()
+    real_check = planner.checker.check
+
+    def check_without_chosen(cands, order, prev_key=None):
+        order = np.array([i for i in order if cands.key(int(i)) != chosen], dtype=np.int64)
+        return real_check(cands, order, prev_key=prev_key)
+
+    # another grasp passes while the chosen one fails: the switch is deferred, and although the arm
+    # is at the chosen standoff no grasp starts from the unchecked (held) choice
+    monkeypatch.setattr(planner.checker, "check", check_without_chosen)
+    out = planner.tick(t, scene.grasp_set(t), scene.clouds(t), scene.robot_state(t, q_s, planner.kin))
+    assert out.selection.key == chosen and planner.held
+    assert out.decision.action == "approach" and out.command.mode == "track_pose"
+    np.testing.assert_allclose(out.command.target.position, standoff[:3, 3], atol=1e-6)
+    # nothing passes at all: still held within keep_choice_s ...
+    monkeypatch.setattr(planner.checker, "check", lambda c, o, prev_key=None: CheckReport(None, 0, 1, {"no_ik": 1}))
+    t += 200 * MS
+    out = planner.tick(t, scene.grasp_set(t), scene.clouds(t), scene.robot_state(t, planner.q_home, planner.kin))
+    assert out.selection.key == chosen and out.decision.action == "approach"
+    # ... and dropped after it: the robot tracks the object from a clear pose
+    t += int(planner.config.keep_choice_s * 1e9)
+    out = planner.tick(t, scene.grasp_set(t), scene.clouds(t), scene.robot_state(t, planner.q_home, planner.kin))
+    assert not out.selection.found and out.decision.action == "track_object"
+    # the chosen grasp passing again is approached and grasped as before
+    monkeypatch.setattr(planner.checker, "check", real_check)
+    out, t = run(planner, 2, t0=t + 66 * MS, q=q_s)
+    assert out.decision.action in ("approach", "grasp")

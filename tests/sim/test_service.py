@@ -116,3 +116,21 @@ def test_runs_without_the_camera(bus, start_service):
     assert wait_for(lambda: state.received > 50 and body.received > 3, timeout=60), sim.log()
     assert rgbd.received == 0
     assert sim.stop() == 0
+
+
+def test_first_episode_waits_for_the_named_services(bus, start_service):
+    import time
+
+    episode = bus.subscribe("sim/episode", m.EpisodeEvent, queue=10)
+    state = bus.subscribe("robot/state", m.RobotState, queue=1)
+    sim = start_service("services.sim.service", "--scenario", "systematic_mayo_bottle_flat",
+                        "--set", "camera.enabled=false", "--set", 'wait_for=["late_planner"]')
+    time.sleep(3.0)
+    assert sim.alive(), sim.log()
+    # no peer named late_planner yet: no episode has started and the world is not stepping
+    assert episode.received == 0 and state.received == 0
+    bus.declare_health("late_planner")
+    ev = wait_for(episode.latest, timeout=30)
+    assert ev is not None and ev.event == "start", sim.log()
+    assert wait_for(lambda: state.received > 10, timeout=30), sim.log()
+    assert sim.stop() == 0
