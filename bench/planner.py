@@ -13,23 +13,44 @@ Prints one JSON object:
   scene finds one (target >= 0.99); feasible_found_3_ticks: within the first three ticks (0.2 s
   at 15 Hz), as the running planner sees a scene;
 - switches_still: changes of the chosen grasp (id and flip) per second while the hand holds
-  still (tremor only), grasps coming from the grasping pipeline each frame (target < 0.2);
-  standoff_jumps_still: the same counting only changes that move the standoff by more than
-  3 cm or 15 degrees (a switch to a near-identical grasp, e.g. when the grasping service drops
-  the chosen id from its published best 100, moves the robot by millimetres);
+  still (tremor only), on the recorded grasp sets (sim) or the pipeline's each frame (synthetic)
+  (target < 0.2); standoff_jumps_still: the same counting only changes that move the standoff
+  by more than 3 cm or 15 degrees (a switch to a near-identical grasp, e.g. when the grasping
+  service drops the chosen id from its published best 100, moves the robot by millimetres);
+  standoff_step_still_p50/p90_cm: how far the standoff of an unchanged choice moves per tick;
 - switch_after_rotation: the share of scenes where turning object and hand by 90 degrees about
   the axis toward the robot makes the planner choose another grasp (reported with the count).
 
-Scenes are SYNTHETIC (said in the output as "scenes": "synthetic"): a box or cylinder object
-(4-20 cm) in the handover zone 0.5-0.7 m in front of the robot at 0.3-0.5 m height, tilted 0, 45
-or 90 degrees, held by a point-cloud hand (palm and four fingers) from below, from the side or at
-one end, on the human's side; surface points with 2 mm noise. Grasps come from the project's
-grasping pipeline at its service defaults (services/grasping: analytic sampler +
-Metropolis-Hastings refinement, best 100 published), as the planner would receive them; for
-the tick-time scenes a set with fewer than 100 is filled to 100 with perturbed copies (+-2 cm,
-+-10 degrees about z) so that every timed tick has 200 candidates after flips.
+Scenes come from the sim by default ("scenes": "sim" in the output): bench/data/sim_scenes.npz,
+made by ``--extract-scenes`` from recordings of sim episodes (`handover eval ... --record`,
+`handover demo`) in which the real perception and grasping services ran. Each scene is one
+recorded grasp set with the clouds it was computed from and the robot's q at the set's stamp,
+while the sim said the hand was presented (and the gripper was still open); still sequences are
+runs of consecutive such frames of one episode while the giver holds still. How each figure uses
+them:
+- tick time / feasible_found: each scene ticked once from a reset planner at the set's recorded
+  stamp, with the recorded q; a set with fewer than 100 grasps (the recorded sets hold 10-100)
+  is filled to 100 as below (`fill_grasps`); the oracle gets the same filled set;
+- switches_still: each still sequence replayed through one Planner (config defaults) at 15 Hz
+  with the recorded stamps, each tick on the latest set and latest clouds captured by then, as
+  the service takes them; counted after the first 0.5 s (the planner's smoothing settling);
+  still_ticks_without_selection says why a tick chose nothing (grasping: the task model started
+  a grasp because the recorded arm had reached the chosen standoff);
+- switch_after_rotation: the still sequence's first 2 s replayed again with hand, object and
+  grasps turned rigidly 90 degrees about base x through the palm, the arm at its last q.
 
-    nice -n 10 .venv/bin/python bench/planner.py --scenes 40
+``--synthetic`` builds the old scenes instead: a box or cylinder object (4-20 cm) in the handover
+zone 0.5-0.7 m in front of the robot at 0.3-0.5 m height, tilted 0, 45 or 90 degrees, held by a
+point-cloud hand (palm and four fingers) from below, from the side or at one end, on the human's
+side; surface points with 2 mm noise; the robot at home. Grasps come from the project's grasping
+pipeline at its service defaults (services/grasping: analytic sampler + Metropolis-Hastings
+refinement, best 100 published), as the planner would receive them; for the tick-time scenes a
+set with fewer than 100 is filled to 100 with perturbed copies (+-2 cm, +-10 degrees about z)
+so that every timed tick has 200 candidates after flips.
+
+    nice -n 10 .venv/bin/python bench/planner.py                      # the shipped sim scenes
+    nice -n 10 .venv/bin/python bench/planner.py --synthetic --scenes 40
+    .venv/bin/python bench/planner.py --extract-scenes runs/eval-*/ours/eval.mcap -o bench/data/sim_scenes.npz
 """
 
 from __future__ import annotations
@@ -47,7 +68,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from common import messages as m  # noqa: E402
-from common.geometry import make_transform, matrix_to_pose, rot_axis  # noqa: E402
+from common.geometry import make_transform, matrix_to_pose, matrix_to_quat, rot_axis  # noqa: E402
 from services.planner.config import PlannerConfig  # noqa: E402
 from services.planner.planner import Planner  # noqa: E402
 from services.planner.select import CheckParams, RobotChecker, grasp_cost, make_candidates, pose_error  # noqa: E402
@@ -168,27 +189,296 @@ class GraspSource:
         k = min(self.n, len(st))
         poses, scores = st.poses[:k].astype(np.float64), st.scores[:k].astype(np.float32)
         ids, widths = st.ids[:k].astype(np.int64), st.widths[:k].astype(np.float32)
-        if top_up and 0 < k < self.n:
-            # like the refinement's own perturbations: +-2 cm, and +-10 degrees about z
-            rng = np.random.default_rng(int(stamp_ns) % (1 << 32))
-            pick = rng.integers(0, k, self.n - k)
-            extra = poses[pick].copy()
-            extra[:, :3, 3] += rng.uniform(-0.02, 0.02, (len(pick), 3))
-            for e, a in zip(extra, rng.uniform(-0.17, 0.17, len(pick))):
-                e[:3, :3] = e[:3, :3] @ rot_axis("z", a)
-            poses = np.concatenate([poses, extra])
-            scores = np.concatenate([scores, 0.9 * scores[pick]]).astype(np.float32)
-            ids = np.concatenate([ids, 1_000_000 + np.arange(len(pick))])
-            widths = np.concatenate([widths, widths[pick]])
-        return m.GraspSet(
+        gs = m.GraspSet(
             header=m.Header(stamp_ns=stamp_ns), poses=np.ascontiguousarray(poses), scores=scores,
             ids=ids.astype(np.int64), widths=widths.astype(np.float32),
         )
+        return fill_grasps(gs, self.n) if top_up else gs
+
+
+def fill_grasps(gs: m.GraspSet, n: int = 100) -> m.GraspSet:
+    """A set with fewer than n grasps filled to n with perturbed copies of its own grasps, like the
+    refinement's own perturbations (+-2 cm, +-10 degrees about z; 0.9 of the score; new ids), so
+    that every timed tick has 2n candidates after flips. Seeded by the set's stamp."""
+    poses, scores = np.asarray(gs.poses, np.float64), np.asarray(gs.scores, np.float32)
+    ids, widths = np.asarray(gs.ids, np.int64), np.asarray(gs.widths, np.float32)
+    k = len(poses)
+    if not 0 < k < n:
+        return gs
+    rng = np.random.default_rng(int(gs.header.stamp_ns) % (1 << 32))
+    pick = rng.integers(0, k, n - k)
+    extra = poses[pick].copy()
+    extra[:, :3, 3] += rng.uniform(-0.02, 0.02, (len(pick), 3))
+    for e, a in zip(extra, rng.uniform(-0.17, 0.17, len(pick))):
+        e[:3, :3] = e[:3, :3] @ rot_axis("z", a)
+    return gs.model_copy(update={
+        "poses": np.ascontiguousarray(np.concatenate([poses, extra])),
+        "scores": np.concatenate([scores, 0.9 * scores[pick]]).astype(np.float32),
+        "ids": np.concatenate([ids, 1_000_000 + np.arange(len(pick))]).astype(np.int64),
+        "widths": np.concatenate([widths, widths[pick]]).astype(np.float32),
+    })
 
 
 def robot_state(q: np.ndarray, stamp_ns: int, kin) -> m.RobotState:
     return m.RobotState(header=m.Header(stamp_ns=stamp_ns), q=np.asarray(q, np.float64), dq=np.zeros(7),
                         gripper_width=0.08, grasped=False, ee_pose=matrix_to_pose(kin.fk(q, "tcp")))
+
+
+# --- sim scenes: extraction from recordings, and loading ----------------------------------------
+
+SIM_SCENES = Path(__file__).resolve().parent / "data" / "sim_scenes.npz"
+EXTRACT_KEYS = ["perception/clouds", "grasping/grasps", "robot/state", "sim/episode"]
+
+
+def _episodes_of(path: Path) -> list[dict]:
+    """One pass over a recording: per sim episode (file order; sim stamps restart at 0 each
+    episode), the (grasp set, the clouds it was computed from, nearest robot state) pairs while
+    the hand is presented (sim/episode presented .. released or end)."""
+    import bisect
+
+    from common.recording import ReadResult, read_messages
+
+    eps: list[dict] = []
+    ep: dict | None = None
+    res = ReadResult()
+    for rec in read_messages(path, EXTRACT_KEYS, result=res):
+        kind = rec.key.rsplit("/", 1)[-1]
+        if kind == "episode":
+            ev = rec.decode()
+            if ev.event == "start":
+                ep = {"file": path.name, "scenario": ev.scenario, "object": ev.object, "seed": ev.seed,
+                      "presented": None, "until": None, "clouds": {}, "grasps": [], "state_t": [], "state": []}
+                eps.append(ep)
+            elif ep is not None and ev.event == "presented":
+                ep["presented"] = ev.header.stamp_ns
+            elif ep is not None and ev.event in ("released", "end") and ep["until"] is None:
+                ep["until"] = ev.header.stamp_ns
+            continue
+        if ep is None:
+            continue
+        if kind == "clouds":
+            ep["clouds"][rec.publish_time_ns] = rec  # decoded only when paired
+        elif kind == "grasps":
+            ep["grasps"].append(rec.decode())
+        elif kind == "state":
+            ep["state_t"].append(rec.publish_time_ns)
+            ep["state"].append(rec)
+    out = []
+    for ep in eps:
+        pairs = []
+        t0, t1 = ep["presented"], ep["until"]
+        for gs in ep["grasps"]:
+            src = gs.header.source_stamp_ns
+            if t0 is None or src is None or src < t0 or (t1 is not None and src >= t1) or not len(gs.poses):
+                continue
+            rec = ep["clouds"].get(src)
+            if rec is None or not ep["state_t"]:
+                continue
+            t = gs.header.stamp_ns  # the planner would tick on this set from its arrival on
+            i = bisect.bisect_left(ep["state_t"], t)
+            i = min(range(max(i - 1, 0), min(i + 1, len(ep["state_t"]))), key=lambda j: abs(ep["state_t"][j] - t))
+            pairs.append((t, rec, gs, i))
+        ep["pairs"] = pairs
+        if pairs:
+            out.append(ep)
+    if res.truncated:
+        print(f"{path}: read up to a cut-off record ({res.error})", file=sys.stderr)
+    return out
+
+
+GRID = 2.0**-12  # m: stored grasp and palm positions are rounded to this (0.24 mm steps)
+POINT_GRID = 2.0**-10  # m: cloud points to ~1 mm steps (0.5 mm at most), the depth image's own resolution
+
+
+def _grid(x: np.ndarray, step: float = GRID) -> np.ndarray:
+    """float32 on a binary grid: the low mantissa bits become zeros, so the npz compresses ~2x."""
+    return (np.round(np.asarray(x, np.float64) / step) * step).astype(np.float32)
+
+
+def extract_scenes(paths: list[Path], out: Path, n_scenes: int = 40, seq_s: float = 4.0, seqs_per_ep: int = 2,
+                   max_hand: int | None = None, max_object: int = 64, settle_s: float = 0.5,
+                   still_m: float = 0.04, gap_s: float = 0.3, min_seq_s: float = 2.0) -> dict:
+    """Pick scenes and still-hand sequences from recordings and write them to a compact npz.
+
+    - frames: one per picked (grasp set, the clouds it came from) pair: hand points (strided down
+      to the planner's ``max_check_points``, exactly the points its checks use), object points
+      (to ``max_object``: the planner uses them only for the push limit and the tracking pose),
+      palm pose, grasps (position + wxyz quaternion, score, id, width), the robot's q and gripper
+      width at the nearest robot/state, the tick stamp (the set's own stamp: the planner ticks on
+      it from its arrival) and the episode. float32 throughout, rounded to binary grids so the
+      npz compresses: cloud points to 1/1024 m (the depth image is in whole millimetres), grasp and
+      palm positions to 1/4096 m, quaternions and q to 1/16384.
+    - sequences: [start, end) frame ranges of consecutive frames of one episode while the hand
+      holds still: from ``settle_s`` after the sim said presented until released/end, no gap over
+      ``gap_s`` (the planner's vision deadline), the perceived palm within ``still_m`` of the
+      episode's median palm (the giver holds still; perception's palm jitters by 1-3 cm), the
+      gripper open; ``min_seq_s`` to ``seq_s`` long, at most ``seqs_per_ep`` per episode.
+    - scenes: ``n_scenes`` frame indices spread evenly over episodes and, within each, over its
+      presented pairs with at least ``min_hand_points`` hand points, the gripper open and the set's
+      clouds younger than 0.8 of the vision deadline at the set's stamp.
+    """
+    from services.planner.planner import subsample
+
+    cfg = PlannerConfig()
+    max_hand = max_hand or cfg.max_check_points
+    eps = []
+    for p in paths:
+        for ep in _episodes_of(Path(p)):
+            ep["file"] = "/".join(Path(p).resolve().parts[-3:])
+            eps.append(ep)
+    if not eps:
+        raise SystemExit("no presented (clouds, grasps) pairs in " + ", ".join(map(str, paths)))
+    decoded: dict[int, m.Message] = {}
+
+    def dec(rec) -> m.Message:  # each record decoded once
+        if id(rec) not in decoded:
+            decoded[id(rec)] = rec.decode()
+        return decoded[id(rec)]
+
+    def ok(ep, k, scene: bool = False) -> bool:
+        t, rec, gs, i = ep["pairs"][k]
+        # a scene is ticked at its set's stamp on the set's own clouds: those must not be stale then
+        return (dec(ep["state"][i]).gripper_width >= 0.075 and len(dec(rec).hand_points) >= cfg.min_hand_points
+                and (not scene or t - rec.publish_time_ns <= 0.8 * cfg.vision_deadline_s * 1e9))
+
+    seq_ranges: list[tuple[int, int, int]] = []  # (episode, first pair, end pair)
+    for e, ep in enumerate(eps):
+        pairs = ep["pairs"]
+        t_of = [pr[0] for pr in pairs]
+        palms = np.array([dec(pr[1]).palm.position for pr in pairs])
+        median = np.median(palms, axis=0)
+        good = [ok(ep, k) and t_of[k] - ep["presented"] >= settle_s * 1e9
+                and np.linalg.norm(palms[k] - median) <= still_m for k in range(len(pairs))]
+        k = got = 0
+        while k < len(pairs) and got < seqs_per_ep:
+            if not good[k]:
+                k += 1
+                continue
+            j = k + 1
+            while (j < len(pairs) and good[j] and t_of[j] - t_of[j - 1] <= gap_s * 1e9
+                   and t_of[j] - t_of[k] <= seq_s * 1e9):
+                j += 1
+            if t_of[j - 1] - t_of[k] >= min_seq_s * 1e9:
+                seq_ranges.append((e, k, j))
+                got += 1
+            k = j
+    usable = [[k for k in range(len(ep["pairs"])) if ok(ep, k, scene=True)] for ep in eps]
+    share, left = [0] * len(eps), n_scenes
+    while left > 0 and any(share[e] < len(usable[e]) for e in range(len(eps))):
+        for e in range(len(eps)):
+            if left and share[e] < len(usable[e]):
+                share[e] += 1
+                left -= 1
+    scene_keys = []
+    for e, n in enumerate(share):
+        if n:
+            idx = np.linspace(0, len(usable[e]) - 1, n).round().astype(int)
+            scene_keys += [(e, usable[e][j]) for j in idx]
+    picks = {(e, kk) for e, k, j in seq_ranges for kk in range(k, j)} | set(scene_keys)
+    order = sorted(picks)  # episode, then time: each sequence stays contiguous
+    where = {key: f for f, key in enumerate(order)}
+
+    hand, obj, gpos, gquat, gscore, gid, gwidth = [], [], [], [], [], [], []
+    hoff, ooff, goff = [0], [0], [0]
+    palm, q, grip, stamp, cstamp, fep = [], [], [], [], [], []
+    for e, k in order:
+        ep = eps[e]
+        t, rec, gs, i = ep["pairs"][k]
+        cl, st = dec(rec), dec(ep["state"][i])
+        h = subsample(np.asarray(cl.hand_points, np.float32), max_hand)
+        o = subsample(np.asarray(cl.object_points, np.float32), max_object)
+        hand.append(h), obj.append(o)
+        hoff.append(hoff[-1] + len(h)), ooff.append(ooff[-1] + len(o))
+        P = np.asarray(gs.poses, np.float64)
+        gpos.append(P[:, :3, 3]), gquat.append(matrix_to_quat(P[:, :3, :3]))
+        gscore.append(np.asarray(gs.scores)), gid.append(np.asarray(gs.ids, np.int64))
+        gwidth.append(np.asarray(gs.widths))
+        goff.append(goff[-1] + len(P))
+        palm.append([*cl.palm.position, *cl.palm.quaternion])
+        q.append(np.asarray(st.q)), grip.append(st.gripper_width)
+        stamp.append(t), cstamp.append(cl.header.stamp_ns), fep.append(e)
+    meta = {
+        "sources": sorted({ep["file"] for ep in eps}), "max_hand_points": max_hand, "max_object_points": max_object,
+        "grid_m": GRID, "point_grid_m": POINT_GRID, "seq_s": seq_s, "min_seq_s": min_seq_s, "settle_s": settle_s,
+        "still_m": still_m, "gap_s": gap_s, "n_scenes": n_scenes, "seqs_per_ep": seqs_per_ep,
+        "made_by": "bench/planner.py --extract-scenes " + " ".join(str(p) for p in paths),
+    }
+    arrays = dict(
+        ep_scenario=np.array([ep["scenario"] for ep in eps]), ep_object=np.array([ep["object"] for ep in eps]),
+        ep_file=np.array([ep["file"] for ep in eps]),
+        frame_episode=np.array(fep, np.int16), frame_stamp_ns=np.array(stamp, np.int64),
+        frame_cloud_stamp_ns=np.array(cstamp, np.int64),
+        frame_palm=np.concatenate([_grid(np.array(palm)[:, :3]), _grid(np.array(palm)[:, 3:], 2.0**-14)], 1),
+        frame_q=_grid(q, 2.0**-14), frame_gripper=_grid(grip),
+        hand_points=_grid(np.concatenate(hand), POINT_GRID), hand_offsets=np.array(hoff, np.int32),
+        object_points=_grid(np.concatenate(obj), POINT_GRID), object_offsets=np.array(ooff, np.int32),
+        grasp_positions=_grid(np.concatenate(gpos)), grasp_quaternions=_grid(np.concatenate(gquat), 2.0**-14),
+        grasp_scores=_grid(np.concatenate(gscore)), grasp_ids=np.concatenate(gid),
+        grasp_widths=_grid(np.concatenate(gwidth)), grasp_offsets=np.array(goff, np.int32),
+        scenes=np.array([where[key] for key in scene_keys], np.int32),
+        sequences=np.array([(where[(e, k)], where[(e, j - 1)] + 1) for e, k, j in seq_ranges], np.int32).reshape(-1, 2),
+        meta=np.array(json.dumps(meta)),
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out, **arrays)
+    st_ns = arrays["frame_stamp_ns"]
+    return {"out": str(out), "bytes": out.stat().st_size, "episodes": len(eps), "frames": len(order),
+            "scenes": len(scene_keys), "sequences": len(seq_ranges),
+            "still_seconds": round(float(sum(st_ns[b - 1] - st_ns[a] for a, b in arrays["sequences"]) * 1e-9), 1),
+            "per_episode": [f"{ep['file']} {ep['scenario']}: {len(ep['pairs'])} pairs, {share[e]} scenes, "
+                            f"{sum(s_[0] == e for s_ in seq_ranges)} still sequences" for e, ep in enumerate(eps)]}
+
+
+class SimScenes:
+    """The shipped scenes (``extract_scenes``' npz) as the planner's input messages."""
+
+    def __init__(self, path: Path = SIM_SCENES):
+        if not Path(path).is_file():
+            raise SystemExit(f"{path} does not exist: run bench/planner.py --extract-scenes REC.mcap ... first, "
+                             "or --synthetic")
+        d = np.load(path)
+        self.d = {k: d[k] for k in d.files}
+        self.meta = json.loads(str(self.d["meta"]))
+        self.scenes = [int(f) for f in self.d["scenes"]]
+        self.sequences = [(int(a), int(b)) for a, b in self.d["sequences"]]
+
+    def __len__(self) -> int:
+        return len(self.d["frame_stamp_ns"])
+
+    def episode(self, f: int) -> str:
+        e = int(self.d["frame_episode"][f])
+        return f"{self.d['ep_file'][e]}:{self.d['ep_scenario'][e]}"
+
+    def objects(self) -> list[str]:
+        return sorted(set(str(o) for o in self.d["ep_object"]))
+
+    def stamp(self, f: int) -> int:
+        return int(self.d["frame_stamp_ns"][f])
+
+    def q(self, f: int) -> np.ndarray:
+        return self.d["frame_q"][f].astype(np.float64)
+
+    def frame(self, f: int, turn: np.ndarray | None = None) -> tuple[m.GraspSet, m.HandObjectClouds]:
+        """The recorded grasp set and its clouds; ``turn`` (4x4, base) moves both rigidly."""
+        from common.geometry import quat_to_matrix
+
+        d = self.d
+        sl = lambda name: slice(int(d[name + "_offsets"][f]), int(d[name + "_offsets"][f + 1]))  # noqa: E731
+        hand = d["hand_points"][sl("hand")].astype(np.float64)
+        obj = d["object_points"][sl("object")].astype(np.float64)
+        g = sl("grasp")
+        poses = make_transform(quat_to_matrix(d["grasp_quaternions"][g]), d["grasp_positions"][g])
+        palm = make_transform(quat_to_matrix(d["frame_palm"][f, 3:]), d["frame_palm"][f, :3])
+        if turn is not None:
+            hand, obj = hand @ turn[:3, :3].T + turn[:3, 3], obj @ turn[:3, :3].T + turn[:3, 3]
+            poses, palm = turn[None] @ poses, turn @ palm
+        t, tc = self.stamp(f), int(d["frame_cloud_stamp_ns"][f])
+        cl = m.HandObjectClouds(header=m.Header(stamp_ns=tc), hand_points=hand.astype(np.float32),
+                                object_points=obj.astype(np.float32), palm=matrix_to_pose(palm))
+        gs = m.GraspSet(header=m.Header(stamp_ns=t, source_stamp_ns=tc), poses=np.ascontiguousarray(poses),
+                        scores=d["grasp_scores"][g].astype(np.float32), ids=d["grasp_ids"][g].astype(np.int64),
+                        widths=d["grasp_widths"][g].astype(np.float32))
+        return gs, cl
 
 
 # --- measurements ------------------------------------------------------------------------------
@@ -215,27 +505,10 @@ def oracle_feasible(planner: Planner, grasps: m.GraspSet, clouds: m.HandObjectCl
     return False
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", type=int, default=30, help="scenes for tick time and feasible_found")
-    ap.add_argument("--still-scenes", type=int, default=4, help="scenes for switches_still / rotation")
-    ap.add_argument("--still-s", type=float, default=6.0, help="seconds of still hand per scene")
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
-    rng = np.random.default_rng(args.seed)
-
-    cfg = PlannerConfig()
-    planner = Planner(cfg)
-    paper = Planner(PlannerConfig(checks={"ik_mode": "paper"}), checker=None)
-    kin = planner.kin
-    q_home = planner.q_home
-
-    ticks, ticks_paper, n_cand = [], [], []
-    cpu, cpu_paper = [], []
-    oracle_yes = found_when_oracle = found3_when_oracle = found_any = 0
-    rejected: dict[str, int] = {}
-    for s in range(args.scenes):
-        scene = Scene(np.random.default_rng(args.seed * 1000 + s))
+def synthetic_tick_scenes(n: int, seed: int, q_home: np.ndarray):
+    """(label, stamp, grasps filled to 100, clouds, q) per synthetic scene, after 4 settling frames."""
+    for s in range(n):
+        scene = Scene(np.random.default_rng(seed * 1000 + s))
         src = GraspSource(seed=s)
         t_ns = 10**12
         # a few frames so the refined set has settled, as in the running system
@@ -245,9 +518,137 @@ def main(argv: list[str] | None = None) -> int:
             t_ns += 66 * MS
         if not len(gs.poses):
             continue
-        st = robot_state(q_home, t_ns, kin)
         cl = cl.model_copy(update={"header": m.Header(stamp_ns=t_ns)})
         gs = gs.model_copy(update={"header": m.Header(stamp_ns=t_ns)})
+        yield f"synthetic {s} {scene.kind} {scene.grip}", t_ns, gs, cl, q_home
+
+
+def sim_tick_scenes(sim: SimScenes, n: int):
+    """(label, stamp, grasps filled to 100, clouds, recorded q) per shipped sim scene, as recorded:
+    the tick at the set's stamp, its clouds at theirs."""
+    for f in sim.scenes[:n]:
+        gs, cl = sim.frame(f)
+        yield f"{sim.episode(f)} t={sim.stamp(f) * 1e-9:.2f}", sim.stamp(f), fill_grasps(gs, 100), cl, sim.q(f)
+
+
+def synthetic_still_runs(n: int, seed: int, still_s: float, q_home: np.ndarray):
+    """Per scene, a generator of ("still"|"turn", stamp, grasps, clouds, q): still_s of a still
+    hand, then 2 s after object and hand turned 90 degrees; grasps from the pipeline each frame."""
+    def run(s):
+        scene = Scene(np.random.default_rng(10_000 + seed * 1000 + s))
+        src = GraspSource(seed=100 + s)
+        t_ns, n_ticks = 10**12, int(still_s * FPS)
+        for k in range(n_ticks):
+            cl = scene.clouds(k / FPS, t_ns)
+            yield "still", t_ns, src.grasps(cl, t_ns), cl, q_home
+            t_ns += 66 * MS
+        scene.rotate(np.pi / 2)
+        for k in range(2 * FPS):
+            cl = scene.clouds((n_ticks + k) / FPS, t_ns)
+            yield "turn", t_ns, src.grasps(cl, t_ns), cl, q_home
+            t_ns += 66 * MS
+    for s in range(n):
+        yield f"synthetic {s}", run(s)
+
+
+def sim_still_runs(sim: SimScenes, n: int | None, turn_s: float = 2.0):
+    """Per recorded still sequence, a generator of ("still"|"turn", stamp, grasps, clouds, q): the
+    planner ticks at 15 Hz from the sequence's first set to its last, as the service does on the
+    latest of each input: the latest grasp set that had arrived (its recorded stamp <= now), the
+    latest clouds captured by then (capture stamp <= now; their publish time is not recorded, so
+    this is early by perception's latency), and the robot's recorded q. Then, turned: the
+    sequence's first ``turn_s`` replayed with hand, object and grasps turned 90 degrees about base
+    x (toward the robot) through the last palm position, stamps continuing, the robot at its last
+    recorded q."""
+    dt = int(round(1e9 / FPS))
+
+    cloud_t = sim.d["frame_cloud_stamp_ns"]
+
+    def replay(a, b, turn=None, shift_ns=0, until_ns=None, q_fixed=None):
+        j, i, now = a, a, sim.stamp(a)
+        end = sim.stamp(b - 1) if until_ns is None else min(sim.stamp(b - 1), until_ns)
+        cache: dict[int, tuple] = {}
+        while now <= end:
+            while j + 1 < b and sim.stamp(j + 1) <= now:
+                j += 1  # the latest grasp set that had arrived
+            while i + 1 < b and cloud_t[i + 1] <= now:
+                i += 1  # the latest clouds (captured by now; the planner takes clouds and grasps apart)
+            for f in (i, j):
+                if f not in cache:
+                    gs, cl = sim.frame(f, turn)
+                    if shift_ns:
+                        gs = gs.model_copy(update={"header": m.Header(stamp_ns=gs.header.stamp_ns + shift_ns,
+                                                                      source_stamp_ns=cl.header.stamp_ns + shift_ns)})
+                        cl = cl.model_copy(update={"header": m.Header(stamp_ns=cl.header.stamp_ns + shift_ns)})
+                    cache[f] = gs, cl
+            for f in [f for f in cache if f < min(i, j)]:
+                del cache[f]
+            yield now + shift_ns, cache[j][0], cache[i][1], sim.q(j) if q_fixed is None else q_fixed
+            now += dt
+
+    def run(a, b):
+        last = None
+        for t, gs, cl, q in replay(a, b):
+            last = t
+            yield "still", t, gs, cl, q
+        c = sim.d["frame_palm"][b - 1, :3].astype(np.float64)
+        R = rot_axis("x", np.pi / 2)
+        turn = make_transform(R, c - R @ c)
+        shift = last + dt - sim.stamp(a)
+        for t, gs, cl, q in replay(a, b, turn, shift, sim.stamp(a) + int(turn_s * 1e9), sim.q(b - 1)):
+            yield "turn", t, gs, cl, q
+
+    for a, b in sim.sequences[:n]:
+        yield f"{sim.episode(a)} t={sim.stamp(a) * 1e-9:.2f}-{sim.stamp(b - 1) * 1e-9:.2f}", run(a, b)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", type=int, default=None,
+                    help="scenes for tick time and feasible_found (default: all shipped sim scenes; 30 synthetic)")
+    ap.add_argument("--still-scenes", type=int, default=None,
+                    help="still runs for switches_still / rotation (default: all recorded sequences; 4 synthetic)")
+    ap.add_argument("--still-s", type=float, default=6.0, help="seconds of still hand per synthetic scene")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--synthetic", action="store_true", help="the synthetic scene generator instead of the sim scenes")
+    ap.add_argument("--sim-scenes", type=Path, default=SIM_SCENES, help="the sim scenes npz (default: %(default)s)")
+    ap.add_argument("--extract-scenes", type=Path, nargs="+", metavar="REC.mcap",
+                    help="write sim scenes from these recordings to -o, and exit")
+    ap.add_argument("-o", "--output", type=Path, default=SIM_SCENES, help="npz written by --extract-scenes")
+    ap.add_argument("--n-extract", type=int, default=40, help="scenes --extract-scenes picks")
+    ap.add_argument("--seq-s", type=float, default=4.0, help="longest still sequence --extract-scenes keeps")
+    ap.add_argument("-v", "--verbose", action="store_true", help="one line per scene and run on stderr")
+    args = ap.parse_args(argv)
+    if args.extract_scenes:
+        print(json.dumps(extract_scenes(args.extract_scenes, args.output, n_scenes=args.n_extract, seq_s=args.seq_s),
+                         indent=1))
+        return 0
+    rng = np.random.default_rng(args.seed)
+
+    cfg = PlannerConfig()
+    planner = Planner(cfg)
+    paper = Planner(PlannerConfig(checks={"ik_mode": "paper"}), checker=None)
+    kin = planner.kin
+    q_home = planner.q_home
+    say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.verbose else (lambda *a: None)
+    if args.synthetic:
+        sim = None
+        tick_scenes = synthetic_tick_scenes(30 if args.scenes is None else args.scenes, args.seed, q_home)
+        still_runs = synthetic_still_runs(4 if args.still_scenes is None else args.still_scenes, args.seed,
+                                          args.still_s, q_home)
+        warm_up = FPS  # the synthetic pipeline's refined set settles in the first second
+    else:
+        sim = SimScenes(args.sim_scenes)
+        tick_scenes = sim_tick_scenes(sim, len(sim.scenes) if args.scenes is None else args.scenes)
+        still_runs = sim_still_runs(sim, args.still_scenes)
+        warm_up = FPS // 2  # the recorded set had settled; the planner's own smoothing takes ~0.5 s
+
+    ticks, ticks_paper, n_cand = [], [], []
+    cpu, cpu_paper = [], []
+    oracle_yes = found_when_oracle = found3_when_oracle = found_any = 0
+    rejected: dict[str, int] = {}
+    for label, t_ns, gs, cl, q in tick_scenes:
+        st = robot_state(q, t_ns, kin)
         for pl, store, cpu_store in ((planner, ticks, cpu), (paper, ticks_paper, cpu_paper)):
             pl.reset()
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -259,72 +660,80 @@ def main(argv: list[str] | None = None) -> int:
                 n_cand.append(0 if sel is None else sel.n_candidates)
                 got = sel is not None and sel.found
                 found_any += got
-                if sel is not None:
-                    for k_, v in sel.rejected.items():
-                        rejected[k_] = rejected.get(k_, 0) + v
+                why_not = {} if sel is None else dict(sel.rejected)
+                for k_, v in why_not.items():
+                    rejected[k_] = rejected.get(k_, 0) + v
         # the running planner ticks at 15 Hz on a settling grasp set: also within 3 ticks (0.2 s)
         got3 = got
         for k in range(1, 3):
             if got3:
                 break
-            t_k = t_ns + k * 66 * MS
-            out = planner.tick(t_k, gs.model_copy(update={"header": m.Header(stamp_ns=t_k)}),
-                               cl.model_copy(update={"header": m.Header(stamp_ns=t_k)}), robot_state(q_home, t_k, kin))
+            dk = k * 66 * MS
+            out = planner.tick(t_ns + dk, gs.model_copy(update={"header": m.Header(stamp_ns=gs.header.stamp_ns + dk)}),
+                               cl.model_copy(update={"header": m.Header(stamp_ns=cl.header.stamp_ns + dk)}),
+                               robot_state(q, t_ns + dk, kin))
             got3 = out.selection is not None and out.selection.found
-        orc = got3 or oracle_feasible(planner, gs, cl, q_home, rng)
+        orc = got3 or oracle_feasible(planner, gs, cl, q, rng)
         if orc:
             oracle_yes += 1
             found_when_oracle += got
             found3_when_oracle += got3
+        say(f"scene {label}: {len(gs.poses)} grasps, tick {ticks[-1]:.1f} ms ({cpu[-1]:.1f} cpu), found {got}, "
+            f"in 3 ticks {got3}, oracle {orc}, rejected {why_not}")
 
     # switches while still, and after a 90 degree turn
-    switches, jumps, seconds, turned, turn_scenes = 0, 0, 0.0, 0, 0
+    switches, jumps, seconds, turned, turn_scenes, n_runs = 0, 0, 0.0, 0, 0, 0
+    no_sel: dict[str, int] = {}
+    steps: list[float] = []
     warm, warm_cpu, warm_cand = [], [], []
-    for s in range(args.still_scenes):
-        scene = Scene(np.random.default_rng(10_000 + args.seed * 1000 + s))
-        src = GraspSource(seed=100 + s)
+    for label, run in still_runs:
+        n_runs += 1
         planner.reset()
-        t_ns = 10**12
-        last = None
-        n_ticks = int(args.still_s * FPS)
-        keys, poses = [], []
-        for k in range(n_ticks):
-            cl = scene.clouds(k / FPS, t_ns)
-            gs = src.grasps(cl, t_ns)
+        keys, poses, after = [], [], None
+        for phase, t_ns, gs, cl, q in run:
             t0, c0 = time.perf_counter(), time.thread_time()
-            out = planner.tick(t_ns, gs, cl, robot_state(q_home, t_ns, kin))
-            warm.append((time.perf_counter() - t0) * 1e3)
-            warm_cpu.append((time.thread_time() - c0) * 1e3)
-            warm_cand.append(out.selection.n_candidates if out.selection is not None else 0)
+            out = planner.tick(t_ns, gs, cl, robot_state(q, t_ns, kin))
             sel = out.selection
             found = sel is not None and sel.found
+            if phase == "turn":
+                if found:
+                    after = sel.key
+                continue
+            warm.append((time.perf_counter() - t0) * 1e3)
+            warm_cpu.append((time.thread_time() - c0) * 1e3)
+            warm_cand.append(sel.n_candidates if sel is not None else 0)
             keys.append(sel.key if found else None)
             poses.append(sel.standoff if found else None)
-            t_ns += 66 * MS
-        # count after the first second (the refined set settles)
-        settled = [(k_, p_) for k_, p_ in zip(keys[FPS:], poses[FPS:]) if k_ is not None]
+            if sel is None and len(keys) > warm_up:  # why no selection ran this tick
+                why = ("grasping" if planner.task.mem.grasp_active else
+                       "stale_" + "_".join(k_ for k_, v in out.fresh.items() if not v) if not all(out.fresh.values())
+                       else "no_hand")
+                no_sel[why] = no_sel.get(why, 0) + 1
+        # count after the warm-up
+        settled = [(k_, p_) for k_, p_ in zip(keys[warm_up:], poses[warm_up:]) if k_ is not None]
+        n_sw = n_j = 0
         for (a, pa), (b, pb) in zip(settled, settled[1:]):
-            switches += a != b
+            n_sw += a != b
             dp, dr = pose_error(pa, pb)
-            jumps += dp > 0.03 or dr > np.radians(15)
-        seconds += len(keys[FPS:]) / FPS
-        before = settled[-1] if settled else None
-        scene.rotate(np.pi / 2)
-        after = None
-        for k in range(2 * FPS):
-            cl = scene.clouds((n_ticks + k) / FPS, t_ns)
-            gs = src.grasps(cl, t_ns)
-            out = planner.tick(t_ns, gs, cl, robot_state(q_home, t_ns, kin))
-            if out.selection is not None and out.selection.found:
-                after = out.selection.key
-            t_ns += 66 * MS
+            if a != b:
+                n_j += dp > 0.03 or dr > np.radians(15)
+            else:
+                steps.append(dp)  # the same choice's standoff moving with the perceived palm
+        switches, jumps = switches + n_sw, jumps + n_j
+        seconds += len(keys[warm_up:]) / FPS
+        before = settled[-1][0] if settled else None
         if before is not None and after is not None:
             turn_scenes += 1
             turned += before != after
+        say(f"still {label}: {len(keys[warm_up:]) / FPS:.1f} s counted, {len(settled)} ticks with a choice, "
+            f"{n_sw} switches, {n_j} jumps; turn: before {before}, after {after}")
 
     print(json.dumps({
-        "scenes": "synthetic",
-        "n_scenes": args.scenes,
+        "scenes": "synthetic" if sim is None else "sim",
+        "scene_source": ("synthetic boxes and cylinders in a point-cloud hand" if sim is None else
+                         f"{args.sim_scenes.name}: {len(sim.scenes)} scenes, {len(sim.sequences)} still sequences from "
+                         f"{', '.join(sim.meta['sources'])} (objects: {', '.join(sim.objects())})"),
+        "n_scenes": len(ticks),
         "candidates_p50": float(np.median(n_cand)) if n_cand else 0,
         "tick_p50_ms": round(float(np.median(ticks)), 2),
         "tick_p90_ms": round(float(np.percentile(ticks, 90)), 2),
@@ -344,9 +753,16 @@ def main(argv: list[str] | None = None) -> int:
         "rejected_total": rejected,
         "switches_still": round(switches / max(seconds, 1e-9), 4),
         "standoff_jumps_still": round(jumps / max(seconds, 1e-9), 4),
+        "standoff_step_still_p50_cm": round(float(np.median(steps)) * 100, 2) if steps else None,
+        "standoff_step_still_p90_cm": round(float(np.percentile(steps, 90)) * 100, 2) if steps else None,
         "still_seconds": round(seconds, 1),
+        "still_runs": n_runs,
+        "still_ticks_without_selection": no_sel,
         "switch_after_rotation": bool(turn_scenes and turned / turn_scenes >= 0.5),
         "switch_after_rotation_share": f"{turned}/{turn_scenes}",
+        "switch_after_rotation_scenes": ("synthetic: object and hand turned, grasps from the pipeline" if sim is None
+                                         else "sim still sequences replayed turned 90 deg about base x through the "
+                                              "palm (clouds and recorded grasps turned rigidly)"),
     }))
     return 0
 

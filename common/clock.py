@@ -26,6 +26,12 @@ class Clock(ABC):
     def now_s(self) -> float:
         return self.now_ns() * 1e-9
 
+    @property
+    def epoch(self) -> int:
+        """Counts the times this clock went backwards (a new sim world, a replay looping): what
+        was stamped before belongs to another timeline. The wall clock never does."""
+        return 0
+
     def header(self, seq: int = 0, frame_id: str = "base", source_stamp_ns: int | None = None) -> m.Header:
         return m.Header(stamp_ns=self.now_ns(), seq=seq, frame_id=frame_id, source_stamp_ns=source_stamp_ns)
 
@@ -53,15 +59,22 @@ class SimClock(Clock):
 
     def __init__(self) -> None:
         self._t = 0
+        self._epoch = 0
         self._started = False
         self.rtf = 0.0
         self._cond = threading.Condition()
 
+    @property
+    def epoch(self) -> int:
+        return self._epoch
+
     def feed(self, msg: m.Clock) -> None:
         with self._cond:
             if msg.header.stamp_ns < self._t:
-                # The sim restarted (new episode world or replay loop): follow it back.
+                # The sim restarted (new episode world or replay loop): follow it back, and wake
+                # every sleeper, whose deadline lies in the old timeline.
                 self._t = msg.header.stamp_ns
+                self._epoch += 1
             self._t = max(self._t, msg.header.stamp_ns)
             self._started = True
             self.rtf = msg.rtf
@@ -77,7 +90,8 @@ class SimClock(Clock):
 
     def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool:
         with self._cond:
-            while self._t < t_ns:
+            epoch = self._epoch
+            while self._t < t_ns and self._epoch == epoch:
                 if stop is not None and stop.is_set():
                     return False
                 # Wake at least every 50 ms of wall time to see `stop` even when the sim stalls.
@@ -102,5 +116,9 @@ class Rate:
         self._next += self.period_ns
         if now > self._next:
             self.overruns += 1
+            self._next = now + self.period_ns
+        elif now < self._next - 2 * self.period_ns:
+            # the clock went back (SimClock.epoch): restart the schedule on the new timeline
+            # instead of sleeping until it reaches where the old one was
             self._next = now + self.period_ns
         return ok

@@ -190,14 +190,27 @@ class Service:
             except Exception as exc:  # metrics must never take the service down
                 log.warning("metrics publish failed: %s", exc)
 
+    def on_clock_reset(self) -> None:
+        """The clock went back (`Clock.epoch`): forget what belongs to the old timeline.
+
+        Called from the loop thread before the next `step`. Services whose state carries over
+        from frame to frame (grasping's refined set, the planner's task) override it.
+        """
+
     def run(self) -> None:
         self.setup()
         self.bus.declare_health(self.name)
         metrics_pub = self.bus.publisher(f"metrics/{self.name}", m.ServiceMetrics)
         threading.Thread(target=self._metrics_loop, args=(metrics_pub,), daemon=True, name="metrics").start()
         rate = Rate(self.clock, self.config.rate_hz)
+        epoch = self.clock.epoch
         try:
             while not self.stop_event.is_set():
+                if self.clock.epoch != epoch:
+                    epoch = self.clock.epoch
+                    self.metrics.count("clock_resets")
+                    log.info("the clock went back (a new sim world or a replay loop): state reset")
+                    self.on_clock_reset()
                 self.step()
                 self._steps += 1
                 if not rate.sleep(self.stop_event):

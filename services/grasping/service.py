@@ -52,6 +52,9 @@ class GraspingService(Service):
             self._last_warn = now
             log.warning("cloud rejected: %s", reason)
 
+    def on_clock_reset(self) -> None:
+        self.pipeline.reset()  # a new world: the refined grasps belong to another object
+
     def step(self) -> None:
         msg = self.clouds.take()
         if msg is None:

@@ -42,6 +42,9 @@ class PlannerService(Service):
         self._last_action = None
         log.info("planner: ik_mode=%s rate=%.1f Hz", self.config.checks.ik_mode, self.config.rate_hz)
 
+    def on_clock_reset(self) -> None:
+        self.planner.reset()  # a new world: the task, the choice and the latched grasp are gone
+
     def step(self) -> None:
         t0 = time.perf_counter()
         out = self.planner.tick(self.clock.now_ns(), self.grasps.latest(), self.clouds.latest(),

@@ -89,6 +89,27 @@ def test_sim_clock_follows_clock_messages():
     assert clock.now_ns() >= 15_000_000
 
 
+def test_a_clock_going_back_wakes_sleepers_and_restarts_the_rate():
+    import threading
+
+    clock = SimClock()
+    clock.feed(m.Clock(header=m.Header(stamp_ns=60_000_000_000)))  # the end of a long episode
+    rate = Rate(clock, 10.0)  # next tick at 60.1 s in the old timeline
+    assert clock.epoch == 0
+
+    def new_world():
+        time.sleep(0.05)
+        clock.feed(m.Clock(header=m.Header(stamp_ns=4_000_000)))  # a new world starts at 0
+
+    threading.Thread(target=new_world).start()
+    t0 = time.monotonic()
+    assert rate.sleep()
+    # woken by the jump back (not after the new timeline reaches 60 s), counted as a new epoch,
+    # and the next tick is one period into the new timeline
+    assert time.monotonic() - t0 < 5.0 and clock.epoch == 1
+    assert rate._next == 4_000_000 + rate.period_ns
+
+
 def test_service_config_precedence(tmp_path):
     f = tmp_path / "svc.toml"
     f.write_text('rate_hz = 5.0\ncell = "a"\n')
