@@ -4,9 +4,13 @@
 - rgbd720_jpeg_ms: the same with JPEG color (encode and decode of the JPEG included)
 - rgbd720_fps: frames/s from one process to another on loopback with none lost
 - recorder_drops / recorder_cpu: a `handover record` process over `--duration` seconds of
-  30 FPS 720p RgbdFrame plus 1 kHz RobotState (messages lost, cores it used)
+  30 FPS 720p RgbdFrame plus 1 kHz RobotState (messages lost, cores it used);
+  recorder_drops_rgbd / recorder_drops_state split the loss by stream
 
-Usage: python bench/bus.py [--duration 60] [--quick]
+Every process uses common.bus.local_config (shared memory for large payloads); `--no-shm` turns
+shared memory off, which is the path frames take to a peer on another machine.
+
+Usage: python bench/bus.py [--duration 60] [--quick] [--no-shm]
 """
 
 from __future__ import annotations
@@ -129,7 +133,8 @@ time.sleep(1.0)
 """
 
 
-def recorder(conf_path: str, duration: float) -> tuple[int, float]:
+def recorder(conf_path: str, duration: float) -> tuple[dict[str, int], float]:
+    """Messages lost per stream (camera/rgbd, robot/state) and the recorder's cores."""
     from common.recording import inspect
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -150,8 +155,9 @@ def recorder(conf_path: str, duration: float) -> tuple[int, float]:
         rec.send_signal(2)
         rec.wait(timeout=60)
         ins = inspect(out)
-        got = sum(c.count for k, c in ins.channels.items() if k.endswith(("camera/rgbd", "robot/state")))
-        return n_rgbd + n_state - got, cpu
+        got = {s: sum(c.count for k, c in ins.channels.items() if k.endswith(s))
+               for s in ("camera/rgbd", "robot/state")}
+        return {"camera/rgbd": n_rgbd - got["camera/rgbd"], "robot/state": n_state - got["robot/state"]}, cpu
 
 
 def _cpu(pid: int) -> float:
@@ -164,11 +170,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=60.0, help="recorder test length in seconds")
     ap.add_argument("--quick", action="store_true", help="10 s recorder test, fewer frames")
+    ap.add_argument("--no-shm", action="store_true", help="shared memory off (frames over loopback TCP)")
     args = ap.parse_args()
     duration = 10.0 if args.quick else args.duration
+    load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         conf = Path(tmp) / "z.json5"
-        conf.write_text(json.dumps(local_config(_port())))
+        conf.write_text(json.dumps(local_config(_port(), shm=not args.no_shm)))
         fps, fps_drops = loopback_fps(str(conf), 150 if args.quick else 300)
         drops, cpu = recorder(str(conf), duration)
     print(json.dumps({
@@ -176,9 +184,14 @@ def main() -> None:
         "rgbd720_jpeg_ms": round(codec_ms(True), 2),
         "rgbd720_fps": round(fps, 1),
         "rgbd720_fps_drops": fps_drops,
-        "recorder_drops": drops,
+        "recorder_drops": sum(drops.values()),
+        "recorder_drops_rgbd": drops["camera/rgbd"],
+        "recorder_drops_state": drops["robot/state"],
         "recorder_cpu": round(cpu, 2),
         "recorder_duration_s": duration,
+        "shm": not args.no_shm,
+        # 1-minute load average at start and end (the end includes this script's own processes)
+        "load_avg_1m": [round(load0, 2), round(os.getloadavg()[0], 2)],
     }))
 
 

@@ -125,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (the service's net.threads)")
     ap.add_argument("--skip-resnet50", action="store_true")
+    ap.add_argument("--union", nargs="*", default=[], metavar="FINGER,PALM",
+                    help="also score the light net OR'd with skeleton capsules of these radii (m), e.g. 0.025,0.045")
     args = ap.parse_args(argv)
 
     import torch
@@ -162,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
             nc = NetConfig()
             segmenters["light+skeleton"] = (UnionSegmenter(segmenters[arch][0], DepthSegmenter(
                 nc.union_finger_radius_m, nc.union_palm_radius_m)), trained)
+            for radii in args.union:  # candidate radii for the service's union (config net.union_*)
+                f, p = (float(x) for x in radii.split(","))
+                segmenters[f"light+skeleton({f:g},{p:g})"] = (UnionSegmenter(segmenters[arch][0], DepthSegmenter(f, p)),
+                                                           trained)
     out: dict = {"source": source, "threads": args.threads, "cpu_count": os.cpu_count(), "segmenters": {}}
     for name, (seg, trained) in segmenters.items():
         ex = Extractor(seg, crop, robot_distance=robot_distance)

@@ -10,6 +10,11 @@ well-known one; gossip then links all peers directly. Whoever holds the well-kno
 the others keep their links and re-connect to whoever takes the port next. No router, and no
 traffic leaves the machine.
 
+Large payloads (a raw 1280x720 RgbdFrame is ~4.6 MB) cross between the local processes through
+shared memory: `local_config` turns on zenoh's implicit SHM transport optimisation, which copies
+every payload of `SHM_THRESHOLD` bytes or more into a pool in /dev/shm and sends only a small
+reference over the loopback link (see `local_config` for why and what falls back to the network).
+
 Subscriber callbacks run on zenoh's threads: they only decode and store the latest message (or
 append to a bounded queue) and count what they drop, so a slow service never stalls a session.
 """
@@ -40,16 +45,55 @@ ZENOH_LOG_DEFAULT = "error,zenoh_transport::unicast::establishment::open=off,zen
 _log_started = False
 
 
-def local_config(port: int = LOCAL_PORT, shm: bool | None = None) -> dict:
-    """The single-machine default: peer mode on loopback, no multicast, gossip on."""
+# Shared memory for large payloads, on the local default only (see local_config): zenoh's
+# defaults, made explicit. The pool holds three raw 720p RgbdFrames. A larger one sends fewer
+# frames over the TCP fallback, but a subscriber keeps a dead publisher's pool mapped (and in
+# /dev/shm) until it exits itself, so a long `handover eval`, which starts a sim per episode,
+# holds one pool per episode it has run (zenoh 1.10.2; 64 MiB pools reached 900 MB in 10 minutes).
+SHM_POOL_BYTES = 16 * 1024 * 1024
+SHM_THRESHOLD = 3072  # payloads of this many bytes or more go through SHM
+# Batches per priority in each link's tx queue (zenoh's default 2, its maximum 16), for the
+# priorities of the 1 kHz streams (REAL_TIME, INTERACTIVE_HIGH) and of camera frames (DATA_LOW).
+TX_QUEUE_BATCHES = 16
+
+
+def local_config(port: int = LOCAL_PORT, shm: bool = True) -> dict:
+    """The single-machine default: peer mode on loopback, no multicast, gossip on.
+
+    Transport tuning, measured with bench/bus.py (bench/README.md, "bus"):
+
+    - Shared memory (``shm``): zenoh's ``transport_optimization`` copies every payload of at
+      least `SHM_THRESHOLD` bytes into a `SHM_POOL_BYTES` pool and sends a reference, so a 30 FPS
+      raw 720p camera (~140 MB/s) no longer goes through TCP, zenoh's fragmentation and the
+      receiver's defragmentation. zenoh negotiates it per link: a peer that cannot map this
+      machine's /dev/shm (another host) or has SHM off gets the same payload over its link, and
+      so does every peer for a payload published while the pool is full (the receivers still hold
+      the earlier ones) and, with zenoh 1.10.2, for a publisher's first large payload. The
+      deploy/ configs keep SHM off on purpose (it would bypass the routers' TLS links and access
+      control); only this local default turns it on. The pool is a file in /dev/shm (tmpfs): in
+      a container with docker's 64 MB default /dev/shm, pass ``shm=False`` or enlarge it.
+    - Tx queues: an express publisher (`Bus.publisher`'s default) takes a whole batch per
+      message, so zenoh's default queue of 2 batches holds two 1 kHz RobotStates; when the link's
+      tx task has not written them out within ``wait_before_drop`` (1 ms; a busy 2-core machine
+      delays it that long all the time) the next ones are dropped. 16 batches ride out 16 ms of
+      that without blocking the publisher; ``wait_before_drop`` stays at zenoh's 1 ms so a DROP
+      publisher never blocks longer than it did.
+    """
     conf: dict = {
         "mode": "peer",
         "listen": {"endpoints": [f"tcp/127.0.0.1:{port}", "tcp/127.0.0.1:0"], "exit_on_failure": False},
         "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"], "exit_on_failure": False, "timeout_ms": -1},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+        "transport": {
+            "link": {"tx": {"queue": {"size": {p: TX_QUEUE_BATCHES for p in
+                                               ("real_time", "interactive_high", "data_low")}}}},
+            "shared_memory": {
+                "enabled": shm,
+                "transport_optimization": {"enabled": shm, "pool_size": SHM_POOL_BYTES,
+                                           "message_size_threshold": SHM_THRESHOLD},
+            },
+        },
     }
-    if shm is not None:
-        conf["transport"] = {"shared_memory": {"enabled": shm}}
     return conf
 
 

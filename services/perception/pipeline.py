@@ -212,8 +212,20 @@ class BodyMatcher:
         self._bodies: deque[m.BodyFrame] = deque(maxlen=history)
         self._stamps: deque[int] = deque(maxlen=history)
 
+    # a body frame this much older than the newest one starts a new timeline (a new sim world,
+    # a replay looping): late body frames are a few hundred milliseconds late, never seconds
+    RESTART_NS = 2_000_000_000
+
+    def reset(self) -> None:
+        self._bodies.clear()
+        self._stamps.clear()
+
     def add(self, body: m.BodyFrame) -> None:
         s = body.header.stamp_ns
+        if self._stamps and s < self._stamps[-1] - self.RESTART_NS:
+            # Without this the sorted history would keep the old timeline's later stamps and
+            # drop every new frame (seen: 97% of frames without a body after a few episodes).
+            self.reset()
         if self._stamps and s <= self._stamps[-1]:
             if s == self._stamps[-1]:
                 self._bodies[-1] = body

@@ -89,6 +89,9 @@ class PerceptionService(Service):
             body = drivers.NoBodyTracker()
         return camera, body
 
+    def on_clock_reset(self) -> None:
+        self.matcher.reset()  # the body frames of the old timeline can match nothing new
+
     def step(self) -> None:
         for b in self.body.poll():
             self.matcher.add(b)

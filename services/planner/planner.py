@@ -137,8 +137,10 @@ class Planner:
         self.reset()
 
     def reset(self) -> None:
-        """A new episode: forget the task, the previous choice and the latched grasp."""
+        """A new episode: forget the task, the previous choice, the latched grasp and every
+        grasp id's memory (the grasping service numbers a new episode's grasps from 0 again)."""
         self.task.reset()
+        self.checker.forget()
         self.prev_standoff: np.ndarray | None = None
         self.prev_key: tuple[int, bool] | None = None
         self._tracks: dict[int, tuple[np.ndarray, float, int]] = {}

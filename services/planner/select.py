@@ -424,6 +424,13 @@ class RobotChecker:
         idx = rng.choice(idx, size=min(self.bank.size, len(idx)), replace=False)
         self.bank.add(T[idx], Q[idx])
 
+    def forget(self) -> None:
+        """Drop what is remembered per grasp id (IK seeds, failure counts, RRT back-off): a new
+        episode's grasp ids start again from 0 and name other grasps. The seed bank stays."""
+        self._seeds.clear()
+        self._fails.clear()
+        self._rrt_backoff.clear()
+
     def update(self, q_current: np.ndarray, hand_points: np.ndarray) -> None:
         from common.robot.collision import PointIndex
 

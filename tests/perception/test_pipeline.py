@@ -117,6 +117,17 @@ def test_body_matcher_waits_for_late_body_frames_and_matches_by_stamp():
     assert bm.match(951 * ms, 1100 * ms)[1].header.stamp_ns == 950 * ms
 
 
+def test_body_matcher_follows_a_timeline_that_restarts():
+    ms = 1_000_000
+    bm = BodyMatcher(max_dt_ns=20 * ms, wait_ns=300 * ms, history=8)
+    for s in range(50_000, 50_400, 33):  # the end of a long episode: stamps near 50 s
+        bm.add(_body(s * ms))
+    for s in (0, 33, 66, 99):  # a new sim world starts at 0
+        bm.add(_body(s * ms))
+    st, b = bm.match(66 * ms, 100 * ms)
+    assert st == "matched" and b.header.stamp_ns == 66 * ms
+
+
 def test_color_fallback_finds_skin_and_not_the_blue_object():
     from services.perception.segment import ColorSegmenter
 
