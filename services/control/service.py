@@ -51,7 +51,29 @@ class ControlService(Service):
         self._prev_stamp: int | None = None
         self._last_src: int | None = None
         self._fresh = True
+        self._epoch = self.clock.epoch
         self.backend.start(self.controller)
+
+    def _follow_clock_reset(self) -> None:
+        """A sim clock that went back is a new world: start a fresh controller.
+
+        The old one's safety monitor keeps the newest command and state stamps it saw, which lie
+        in the old timeline's future, so its command watchdog would never fire again, and its
+        commanded state belongs to the old world's arm (seen: an eval episode in which control
+        reported "moving" while it held the new world's arm at home for 30 s). The sim backend
+        keeps no reference to the controller; real arms run on the wall clock, which never goes
+        back.
+        """
+        if self.clock.epoch == self._epoch:
+            return
+        self._epoch = self.clock.epoch
+        cfg: ControlConfig = self.config  # type: ignore[assignment]
+        self.controller = Controller(cfg, backend_limits(cfg.backend), allow_resync=cfg.backend == "sim")
+        self._prev_stamp = None
+        self._last_src = None
+        self._next_status_ns = 0
+        self.metrics.count("clock_resets")
+        log.info("the clock went back (a new sim world): controller restarted")
 
     # ------------------------------------------------------------------ per tick
     def _inputs(self, now_ns: int) -> None:
@@ -84,8 +106,9 @@ class ControlService(Service):
     def _sim_tick(self, timeout: float) -> bool:
         """One tick on the next robot state (or on a timeout); True when a state came."""
         cfg: ControlConfig = self.config  # type: ignore[assignment]
-        c = self.controller
         st = self.backend.wait_state(timeout)
+        self._follow_clock_reset()
+        c = self.controller
         t0 = time.perf_counter()
         now = self.clock.now_ns()
         nominal = 1.0 / cfg.rate_hz
