@@ -224,10 +224,11 @@ def _box_signed_distance(local: tuple[np.ndarray, np.ndarray, np.ndarray], box: 
 
 
 def points_in_closing_region(grasps: np.ndarray, points: np.ndarray,
-                             width: float = MAX_WIDTH) -> np.ndarray:
-    """(N, P) bool: which points lie between the fingers of each grasp ((P,) for one grasp)."""
+                             width: float = MAX_WIDTH, margin: float = 0.0) -> np.ndarray:
+    """(N, P) bool: which points lie between the fingers of each grasp ((P,) for one grasp),
+    the region grown by `margin` on every side."""
     poses, single = _as_poses(grasps)
-    inside = _inside_box(_points_in_hand(poses, points), closing_region(width), 0.0)
+    inside = _inside_box(_points_in_hand(poses, points), closing_region(width), margin)
     return inside[0] if single else inside
 
 

@@ -39,6 +39,7 @@ class SelectionConfig(_Section):
 class ChecksConfig(_Section):
     standoff_clearance_m: float = Field(0.05, ge=0, description="arm-to-hand clearance at the standoff and on the joint path")
     line_clearance_m: float = Field(0.015, ge=0, description="arm-to-hand clearance on the grasp line")
+    closing_clearance_m: float = Field(0.01, ge=0, description="no hand point within this of the volume the pads sweep when they close, at the grasp and at the end of the push (ours: closing would pinch a thumb beside the object)")
     line_step_m: float = Field(0.015, gt=0, description="spacing of the IK'd points on the grasp line")
     ik_mode: Literal["batched", "paper"] = Field("batched", description="batched: one IK call for all candidates; paper: one at a time with a time limit (Trac-IK style)")
     paper_ik_time_s: float = Field(0.005, gt=0, description="time limit of one IK in paper mode (Trac-IK's default 5 ms)")

@@ -62,6 +62,9 @@ the printed text cannot be taken literally:
      push drives the open fingertips into the fingers of a hand holding the object from
      behind, which HandoverSim's judge fails as hand contact). Checks 3 and 4 run line first,
      the cheaper one.
+  5. (ours) No hand point lies where the pads close, at the grasp pose or at the end of the
+     push (the closing region grown by ``closing_clearance_m``, 1 cm): the fingers would pinch
+     the giver's thumb beside the object.
 - A candidate failing a check is skipped and counted in ``Selection.rejected`` by reason.
 """
 
@@ -260,6 +263,7 @@ def select_grasp(grasps: np.ndarray, scores: np.ndarray, prev: np.ndarray | None
 class CheckParams:
     standoff_clearance_m: float = 0.05
     line_clearance_m: float = 0.015
+    closing_clearance_m: float = 0.01
     line_step_m: float = 0.015
     ik_mode: IKMode = "batched"
     paper_ik_time_s: float = 0.005
@@ -603,6 +607,19 @@ class RobotChecker:
         end[:3, 3] = a + (dists[last - 1] if last >= 1 else 0.0) * direction
         return Q[:last + 1], end
 
+    def hand_between_fingers(self, grasp: np.ndarray) -> bool:
+        """Hand points in the volume the pads sweep when they close at this pose (grown by
+        ``closing_clearance_m``): closing there would pinch the giver's thumb or fingers beside the
+        object, which the open-gripper and line checks cannot see (seen: five of fifteen eval
+        episodes ended in hand contact as the pads closed on a thumb). Two stray depth points
+        are tolerated, as in the push limit."""
+        from common.robot.gripper import points_in_closing_region
+
+        if not len(self.hand):
+            return False
+        inside = points_in_closing_region(grasp, self.hand, margin=self.p.closing_clearance_m)
+        return int(np.count_nonzero(inside)) > 2
+
     def gripper_clear(self, grasp: np.ndarray) -> bool:
         from common.robot.gripper import gripper_collision
 
@@ -686,6 +703,9 @@ class RobotChecker:
                     reject("line_blocked")
                     continue
                 line, pushed = walked
+                if self.hand_between_fingers(cands.grasp[i]) or self.hand_between_fingers(pushed):
+                    reject("hand_between_fingers")
+                    continue
                 if time.perf_counter() > t_end:
                     rrt_left = 0
                 backoff = keys[i] in self._rrt_backoff

@@ -291,3 +291,19 @@ def test_a_choice_failing_its_checks_is_held_briefly_and_never_grasped(planner, 
     monkeypatch.setattr(planner.checker, "check", real_check)
     out, t = run(planner, 2, t0=t + 66 * MS, q=q_s)
     assert out.decision.action in ("approach", "grasp")
+
+
+def test_a_thumb_between_the_fingers_rejects_the_grasp(shared_checker):
+    chk = shared_checker
+    q_home = np.asarray(chk.kin.limits.q_home, float)
+    g = scene.grasp_poses()[0]
+    c = make_candidates(g[None], [0.9], None, PlannerConfig().weights())
+    # a few hand points (a thumb) beside the pads (1.6 cm off the grasp along x), where they close
+    local = np.array([[0.016, 0.0, 0.10]]) + np.random.default_rng(0).normal(0, 0.001, (12, 3))
+    thumb = local @ g[:3, :3].T + g[:3, 3]
+    far = thumb + 0.3  # the same points far from the gripper: nothing in the way
+    chk.update(q_home, far)
+    assert chk.check(c, np.array([0])).feasible is not None
+    chk.update(q_home, thumb)
+    rep = chk.check(c, np.array([0]))
+    assert rep.feasible is None and rep.rejected == {"hand_between_fingers": 1}, rep.rejected
