@@ -98,6 +98,34 @@ def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray,
     return out
 
 
+def limit_push_at_palm(grasp: np.ndarray, pushed: np.ndarray, palm: np.ndarray, clearance_m: float) -> np.ndarray:
+    """The pushed grasp pose, pulled back so the fingertips stay ``clearance_m`` from the giver's palm.
+
+    The push goes on past the grasp "assuming that the human will adapt"; HandoverSim's giver
+    does not, and the palm under an object lying on it is hidden from the camera by the object,
+    so neither the hand cloud nor the line check sees it (seen: the pads driven into the palm
+    under a mayo bottle, 35 N). The palm keypoint of body tracking is seen whatever the object
+    hides. The push only ever gets shorter: a fingertip already nearer than the clearance at the
+    grasp pose keeps the grasp (the checks passed it) and is not pushed at all.
+    """
+    from common.robot import gripper as gr
+
+    d_push = float(np.linalg.norm(pushed[:3, 3] - grasp[:3, 3]))
+    if d_push <= 0.0 or clearance_m <= 0.0:
+        return pushed
+    tip = grasp[:3, 3] + (gr.FINGER_BASE_Z + gr.FINGER_LENGTH) * grasp[:3, 2]
+    direction = (pushed[:3, 3] - grasp[:3, 3]) / d_push
+    steps = np.linspace(0.0, d_push, int(np.ceil(d_push / 0.002)) + 1)
+    gap = np.linalg.norm(tip[None] + steps[:, None] * direction[None] - np.asarray(palm, float)[None], axis=1)
+    ok = gap >= clearance_m
+    if ok.all():
+        return pushed
+    d = float(steps[np.argmin(ok)] - 0.002) if ok[0] else 0.0  # the last step still clear
+    out = pushed.copy()
+    out[:3, 3] = grasp[:3, 3] + max(d, 0.0) * direction
+    return out
+
+
 @dataclass(frozen=True)
 class Latched:
     grasp_id: int
@@ -220,6 +248,8 @@ class Planner:
             pushed = sel.pushed
             if clouds is not None and sel.grasp is not None:
                 pushed = limit_push(sel.grasp, sel.pushed, np.asarray(clouds.object_points), cfg.push_palm_margin_m)
+                pushed = limit_push_at_palm(sel.grasp, pushed, np.asarray(clouds.palm.position),
+                                            cfg.push_giver_palm_clearance_m)
             self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, pushed, sel.standoff)
 
         command = self._command(now_ns, decision, sel, clouds, obstacles, T_hand)

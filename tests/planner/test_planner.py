@@ -307,3 +307,21 @@ def test_a_thumb_between_the_fingers_rejects_the_grasp(shared_checker):
     chk.update(q_home, thumb)
     rep = chk.check(c, np.array([0]))
     assert rep.feasible is None and rep.rejected == {"hand_between_fingers": 1}, rep.rejected
+
+
+def test_push_stops_short_of_the_givers_palm():
+    from services.planner.planner import limit_push_at_palm
+
+    grasp = np.eye(4)
+    pushed = grasp.copy()
+    pushed[2, 3] = 0.05
+    tip_z = 0.0584 + 0.054
+    # the palm 6 cm beyond the fingertips along the push: 2 cm of push keep 4 cm
+    out = limit_push_at_palm(grasp, pushed, np.array([0.0, 0.0, tip_z + 0.06]), 0.04)
+    assert 0.017 <= out[2, 3] <= 0.02
+    # a palm off to the side, or the check off: the full push
+    np.testing.assert_allclose(limit_push_at_palm(grasp, pushed, np.array([0.2, 0.0, tip_z]), 0.04), pushed)
+    np.testing.assert_allclose(limit_push_at_palm(grasp, pushed, np.array([0.0, 0.0, tip_z + 0.06]), 0.0), pushed)
+    # already nearer than the clearance at the grasp: no push at all
+    out = limit_push_at_palm(grasp, pushed, np.array([0.0, 0.0, tip_z + 0.03]), 0.04)
+    np.testing.assert_allclose(out[:3, 3], [0.0, 0.0, 0.0])
