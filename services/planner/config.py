@@ -67,6 +67,7 @@ class TaskConfig(_Section):
     still_time_s: float = Field(0.5, ge=0, description="for this long before the approach starts")
     still_window_s: float = Field(1.0, gt=0, description="window of the least-squares palm velocity (ours: 1 s keeps the fit's noise under 1 cm/s with ~1 cm body-tracking jitter at 15 Hz)")
     hand_lost_s: float = Field(0.5, ge=0, description="hand unseen this long: the task goes back to waiting")
+    present_reach_m: float = Field(0.9, gt=0, description="a still palm farther than this from the robot's base is not presenting (ours: the giver's hand at rest before the reach is still too)")
     at_standoff_pos_m: float = Field(0.02, gt=0, description="standoff reached within this distance ...")
     at_standoff_rot_rad: float = Field(0.15, gt=0, description="... and this angle: start the grasp")
     retreat_tol_m: float = Field(0.03, gt=0, description="back at the retreat pose within this distance")

@@ -18,7 +18,8 @@ to `ACTIONS` at its place in the task.
 
 Choices written down here (the paper is silent on them):
 - The approach starts only once the object is presented: the palm has moved slower than
-  ``still_speed_mps`` (2 cm/s) for ``still_time_s`` (0.5 s). Once presented, the robot keeps
+  ``still_speed_mps`` (2 cm/s) for ``still_time_s`` (0.5 s), within ``present_reach_m``
+  (0.9 m, the Panda's reach) of the robot's base. Once presented, the robot keeps
   following the hand reactively even when it moves again, until the hand is lost for
   ``hand_lost_s``.
 - Stale or future-stamped vision inputs (clouds, grasps) never start or continue an approach or
@@ -58,6 +59,7 @@ class TaskParams:
     still_time_s: float = 0.5
     still_window_s: float = 1.0
     hand_lost_s: float = 0.5
+    present_reach_m: float = 0.9
     at_standoff_pos_m: float = 0.02
     at_standoff_rot_rad: float = 0.15
     retreat_tol_m: float = 0.03
@@ -405,7 +407,12 @@ class TaskModel:
         if obs.hand_visible and obs.vision_fresh:
             mem.hand_last_seen_ns = now
             if obs.palm_position is not None:
-                if self.still.update(obs.palm_stamp_ns or now, obs.palm_position):
+                still = self.still.update(obs.palm_stamp_ns or now, obs.palm_position)
+                # a hand at rest out of the arm's reach (the giver before the reach, seen still
+                # at 1.2 m) is not a presented object: an approach started then meets the hand
+                # halfway on its way in
+                near = float(np.linalg.norm(np.asarray(obs.palm_position, dtype=float))) <= p.present_reach_m
+                if still and near:
                     mem.presented = True
         hand_present = mem.hand_last_seen_ns is not None and now - mem.hand_last_seen_ns <= p.hand_lost_s * 1e9
         if not hand_present:

@@ -217,3 +217,12 @@ def test_a_hold_after_the_fingers_began_to_close_does_not_resume_the_grasp():
     s.tick(gripper_width_m=0.03, grasped=True)
     assert s.tick(gripper_width_m=0.03, grasped=True, robot_fresh=False).action == "hold_stale"
     assert s.tick(gripper_width_m=0.03, grasped=True, robot_fresh=True).action == "retreat"
+
+
+def test_a_hand_still_out_of_reach_is_not_presenting():
+    s = Sim()
+    # the giver's hand at rest 1.2 m away, before the reach: still, but no approach
+    for _ in range(40):
+        assert s.tick(palm_position=(1.1, 0.3, 0.4)).action == "wait_home"
+    # brought within reach and held still there: the approach starts
+    s.run_until("approach", palm_position=(0.6, 0.0, 0.4))
