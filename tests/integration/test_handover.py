@@ -3,11 +3,13 @@
 Every service runs as its own process on the test's private zenoh port: sim, perception,
 grasping, planner, control and the recorder, exactly as `handover demo` starts them.
 
-`test_pipeline_runs_end_to_end` checks that data flows through every stage: an episode starts
-and ends with a verdict, clouds, grasps and motion commands carry the camera's source stamp,
-the arm is commanded, and the recording holds every channel and replays. The stronger
-`test_handover_succeeds` (the robot actually takes the object) passes only in some runs on this
-2-core machine (see README, "Not done yet") and runs only with HANDOVER_E2E_SUCCESS=1.
+`test_handover_succeeds_end_to_end` runs one short scenario (the banana held at 45 degrees, the
+one the whole systematic suite succeeded on in every evaluation run since the fixes of 13 Dec,
+in 2.9-4.8 s) and checks that the robot takes the object without touching the hand, that data
+flowed through every stage (clouds, grasps and motion commands carry the camera's source
+stamp), and that the recording holds every channel and replays. `test_other_scenario_succeeds`
+runs a harder one (the banana flat on the palm, HANDOVER_E2E_SCENARIO to choose another) only
+with HANDOVER_E2E_SUCCESS=1: those succeed in some runs only (README, "Not done yet").
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from common.launch import Stack
 from common.recording import inspect, read_messages, replay
 from tests.support import wait_for
 
-SCENARIO = "systematic_banana_flat"
+SCENARIO = "systematic_banana_45"
 SIM = ["--rtf", "0.5"]
 
 
@@ -30,21 +32,21 @@ def _logs(tmp_path) -> str:
     return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}" for p in (tmp_path / "logs").glob("*.log"))
 
 
-def _episode(bus, zenoh_config_file, tmp_path, timeout_s=300):
+def _episode(bus, zenoh_config_file, tmp_path, scenario=SCENARIO, timeout_s=300):
     rec = tmp_path / "run.mcap"
     stack = Stack(bus, tmp_path, str(zenoh_config_file), record=rec, quiet=True, extra={"sim": SIM})
     try:
-        res = stack.episode(SCENARIO, seed=0, obj=None, timeout_s=timeout_s)
+        res = stack.episode(scenario, seed=0, obj=None, timeout_s=timeout_s)
     finally:
         stack.close()
     return stack, res, rec
 
 
 @pytest.mark.slow
-def test_pipeline_runs_end_to_end(bus, zenoh_config_file, tmp_path):
+def test_handover_succeeds_end_to_end(bus, zenoh_config_file, tmp_path):
     stack, res, rec = _episode(bus, zenoh_config_file, tmp_path)
     assert res.scenario == SCENARIO and res.object == "banana", _logs(tmp_path)
-    assert res.success or res.flags, "an episode ends with a verdict"
+    assert res.success and not res.flags, f"episode failed: {res}\n{_logs(tmp_path)}"
     assert stack.latency_sim_ms, "no motion command carried a camera source stamp\n" + _logs(tmp_path)
 
     ins = inspect(rec)
@@ -71,8 +73,9 @@ def test_pipeline_runs_end_to_end(bus, zenoh_config_file, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("HANDOVER_E2E_SUCCESS") != "1",
-                    reason="the simulated handover succeeds only in some runs on this machine; HANDOVER_E2E_SUCCESS=1 runs it")
-def test_handover_succeeds(bus, zenoh_config_file, tmp_path):
-    stack, res, rec = _episode(bus, zenoh_config_file, tmp_path)
+                    reason="the harder scenarios succeed only in some runs; HANDOVER_E2E_SUCCESS=1 runs one")
+def test_other_scenario_succeeds(bus, zenoh_config_file, tmp_path):
+    scenario = os.environ.get("HANDOVER_E2E_SCENARIO", "systematic_banana_flat")
+    stack, res, rec = _episode(bus, zenoh_config_file, tmp_path, scenario=scenario)
     assert res.success, f"episode failed: {res}\n{_logs(tmp_path)}"
     assert "hand_contact" not in res.flags
