@@ -23,7 +23,9 @@ Choices written down here (the paper is silent on them):
   following the hand reactively even when it moves again, until the hand is lost for
   ``hand_lost_s``.
 - Stale or future-stamped vision inputs (clouds, grasps) never start or continue an approach or
-  a grasp: the robot holds where it is (`Pause`) and goes home if the hand stays unseen. A stale
+  a grasp: the robot holds where it is (`Pause`) for as long as vision stays stale (a dead
+  camera or perception process says nothing about where the hand is), and goes home once fresh
+  vision shows no hand for ``hand_lost_s``. A stale
   robot state holds the arm (`HoldStale`) whatever else is true.
 - A grasp that closes on nothing (gripper width under ``empty_width_m`` and no grasp flag)
   opens, backs off to the standoff it came from (`Recover`) and then tries again; each grasp
@@ -360,6 +362,7 @@ class Memory:
     latch_grasp: bool = False  # set when a grasp starts: the service freezes the grasp poses
     presented: bool = False
     hand_last_seen_ns: int | None = None
+    hand_present: bool = False  # as last judged on fresh vision
     drop_arrived_ns: int | None = None
     delivered: bool = False
     action: str | None = None
@@ -414,7 +417,15 @@ class TaskModel:
                 near = float(np.linalg.norm(np.asarray(obs.palm_position, dtype=float))) <= p.present_reach_m
                 if still and near:
                     mem.presented = True
-        hand_present = mem.hand_last_seen_ns is not None and now - mem.hand_last_seen_ns <= p.hand_lost_s * 1e9
+        if obs.vision_fresh:
+            hand_present = mem.hand_last_seen_ns is not None and now - mem.hand_last_seen_ns <= p.hand_lost_s * 1e9
+            mem.hand_present = hand_present
+        else:
+            # Vision itself is gone (stale or future-stamped: a camera or perception process
+            # died, a link is down): nothing says the hand left, so the robot keeps holding where
+            # it is (Pause) rather than swing home past the person; it goes home only when fresh
+            # vision shows no hand for hand_lost_s.
+            hand_present = mem.hand_present
         if not hand_present:
             mem.presented = False
             self.still.reset()

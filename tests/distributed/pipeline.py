@@ -74,7 +74,8 @@ class Pipeline:
         self.sim = self.c.python("realtime", ["-m", "services.sim.service", "--zenoh-config",
                                               str(self.c.config("realtime", "sim")), "--cell", self.cell,
                                               "--scenario", scenario, "--seed", str(seed), "--episodes", "1",
-                                              "--rtf", RTF, *extra], f"{self.cell}/sim", ENV)
+                                              "--rtf", RTF, "--set", 'wait_for=["perception","grasping","planner","control"]',
+                                              *extra], f"{self.cell}/sim", ENV)
         self.own.append(self.sim)
         return self.sim
 

@@ -27,7 +27,7 @@ pytestmark = [
     pipeline_opt_in,
 ]
 
-SCENARIO = "systematic_banana_flat"
+SCENARIO = "systematic_banana_45"  # the CI scenario of tests/integration
 TIMEOUT_S = float(os.environ.get("HANDOVER_NETNS_TIMEOUT", "600"))
 REST = 0.01  # rad/s: every joint slower than this is at rest
 
@@ -162,10 +162,17 @@ def test_malformed_flood_on_every_key_no_crash_no_motion_all_counted(cluster, pi
     assert dead == [], f"crashed under the flood: {dead}\n" + pl.logs()
     assert pl.wait_live(set(SERVICES), 10)
     motion = max((x["dq"] for x in pl.lines("state") if t0 <= x["t"] <= t1), default=0.0)
-    errors: dict[str, dict[str, int]] = {}
-    for x in pl.lines("metrics"):
-        errors[x["service"]] = x["decode_errors"]
-    counted = {svc: {k: n for k, n in errs.items() if k in TOPICS} for svc, errs in errors.items()}
+
+    def counted_now() -> dict[str, dict[str, int]]:
+        errors: dict[str, dict[str, int]] = {}
+        for x in pl.lines("metrics"):
+            errors[x["service"]] = x["decode_errors"]
+        return {svc: {k: n for k, n in errs.items() if k in TOPICS} for svc, errs in errors.items()}
+
+    # a busy service (control's 250 Hz loop) works through its backlog of garbage after the
+    # senders are done: wait, bounded, for the 1 Hz metrics to show the whole flood counted
+    wait(lambda: all(n >= FLOOD for errs in counted_now().values() for n in errs.values()), 20)
+    counted = counted_now()
     print(json.dumps({"figure": "10,000 malformed messages on every key", "max_joint_speed_during": motion,
                       "decode_errors": counted}))
     assert motion < REST or not [x for x in pl.lines("episode") if x["event"] == "presented" and x["t"] <= t1], \

@@ -15,7 +15,7 @@ from tests.distributed.pipeline import pipeline_opt_in
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow, pipeline_opt_in]
 
-SCENARIO = "systematic_banana_flat"
+SCENARIO = "systematic_banana_45"  # the CI scenario of tests/integration
 EPISODE_TIMEOUT_S = float(os.environ.get("HANDOVER_NETNS_TIMEOUT", "600"))
 
 

@@ -115,11 +115,16 @@ def test_approach_starts_once_still_and_stale_inputs_stop_it():
     d = s.run_until("approach")
     assert s.t >= 0.5e9  # waited for the palm to be still
     assert d.intent == Intent("track_pose", "standoff", "open")
-    # vision goes stale: the approach stops (hold), and after the hand is lost the robot goes home
+    # vision goes stale: the approach stops and the arm holds for as long as vision stays stale
+    # (a dead perception process says nothing about where the hand is) ...
     assert s.tick(vision_fresh=False).action == "pause"
-    assert s.run_until("wait_home", vision_fresh=False).intent.mode == "home"
-    # fresh again: the object must be presented (still) again before approaching
-    assert s.tick(vision_fresh=True).action == "wait_home"
+    for _ in range(30):  # 2 s
+        d = s.tick(vision_fresh=False)
+        assert d.action == "pause" and d.intent.mode == "hold"
+    # ... fresh vision without the hand sends it home after hand_lost_s
+    assert s.run_until("wait_home", vision_fresh=True, hand_visible=False).intent.mode == "home"
+    # the hand again: the object must be presented (still) again before approaching
+    assert s.tick(hand_visible=True).action == "wait_home"
     s.run_until("approach")
 
 
