@@ -2,7 +2,9 @@
 
 The deployment's routers (TLS, mutual authentication, access control) link the namespaces;
 perception and grasping run on the camera machine, the planner on the planning machine, control
-and the sim on the realtime machine (tests/distributed/pipeline.py).
+and the sim on the realtime machine (tests/distributed/pipeline.py). It runs by default (about
+40 s); the fault tests beside it, which need the same working handover, are still opt-in
+(HANDOVER_NETNS_PIPELINE=1: 5 of 6 pass, see README).
 """
 
 from __future__ import annotations
@@ -11,9 +13,7 @@ import os
 
 import pytest
 
-from tests.distributed.pipeline import pipeline_opt_in
-
-pytestmark = [pytest.mark.netns, pytest.mark.slow, pipeline_opt_in]
+pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
 SCENARIO = "systematic_banana_45"  # the CI scenario of tests/integration
 EPISODE_TIMEOUT_S = float(os.environ.get("HANDOVER_NETNS_TIMEOUT", "600"))
