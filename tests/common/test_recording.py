@@ -63,8 +63,16 @@ def test_record_inspect_replay_in_order(bus, tmp_path, zenoh_config_file, cell):
     seqs = [x.header.seq for x in got.drain()]
     assert seqs == list(range(50))
     assert cmds.received == 0
-    stamps = [c.header.stamp_ns for c in clock.drain()]
-    assert stamps and stamps == sorted(stamps) and stamps[-1] == state(49).header.stamp_ns
+    # the replayed clock ends at the last state's stamp (the last clock message may still be in
+    # flight when the last state arrives: collect, bounded, until it is in)
+    stamps: list[int] = []
+
+    def clock_done() -> bool:
+        stamps.extend(c.header.stamp_ns for c in clock.drain())
+        return bool(stamps) and stamps[-1] == state(49).header.stamp_ns
+
+    assert wait_for(clock_done, 5), stamps[-3:]
+    assert stamps == sorted(stamps)
 
 
 def test_replay_refuses_actuating_keys_unless_allowed(bus, tmp_path):
