@@ -39,7 +39,7 @@ class ControlService(Service):
 
     def setup(self) -> None:
         cfg: ControlConfig = self.config  # type: ignore[assignment]
-        self.controller = Controller(cfg, backend_limits(cfg.backend), allow_resync=cfg.backend == "sim")
+        self.controller = self._new_controller()
         self.cmd_sub = self.bus.subscribe("planner/command", m.MotionCommand, queue=1)
         self.estop_sub = self.bus.subscribe("control/estop", m.Estop, queue=16)
         self.status_pub = self.bus.publisher("control/status", m.ControlStatus)
@@ -54,6 +54,10 @@ class ControlService(Service):
         self._epoch = self.clock.epoch
         self.backend.start(self.controller)
 
+    def _new_controller(self) -> Controller:
+        cfg: ControlConfig = self.config  # type: ignore[assignment]
+        return Controller(cfg, backend_limits(cfg.backend), allow_resync=cfg.backend == "sim")
+
     def _follow_clock_reset(self) -> None:
         """A sim clock that went back is a new world: start a fresh controller.
 
@@ -67,8 +71,7 @@ class ControlService(Service):
         if self.clock.epoch == self._epoch:
             return
         self._epoch = self.clock.epoch
-        cfg: ControlConfig = self.config  # type: ignore[assignment]
-        self.controller = Controller(cfg, backend_limits(cfg.backend), allow_resync=cfg.backend == "sim")
+        self.controller = self._new_controller()
         self._prev_stamp = None
         self._last_src = None
         self._next_status_ns = 0

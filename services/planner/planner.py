@@ -61,6 +61,19 @@ def subsample(points: np.ndarray, n: int) -> np.ndarray:
     return points[idx]
 
 
+HELD = "held"  # Selection.path_kind of a choice kept from an earlier tick, not checked on this one
+
+
+def _push_to(grasp: np.ndarray, pushed: np.ndarray, d: float) -> np.ndarray:
+    """The pose ``d`` metres from the grasp toward ``pushed`` (``pushed`` itself when d reaches it)."""
+    d_push = float(np.linalg.norm(pushed[:3, 3] - grasp[:3, 3]))
+    if d >= d_push:
+        return pushed
+    out = pushed.copy()
+    out[:3, 3] = grasp[:3, 3] + (pushed[:3, 3] - grasp[:3, 3]) * (d / d_push)
+    return out
+
+
 def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray, margin_m: float) -> np.ndarray:
     """The pushed grasp pose, pulled back so the gripper's palm stops ``margin_m`` short of the object.
 
@@ -90,12 +103,7 @@ def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray,
     # the third nearest point: two stray depth points (sensor noise) do not cancel the push
     nearest = float(np.partition(ahead, min(2, len(ahead) - 1))[min(2, len(ahead) - 1)])
     room = nearest - gr.FINGER_BASE_Z - margin_m  # how far the palm may still advance
-    d = float(np.clip(room, 0.0, d_push))
-    if d >= d_push:
-        return pushed
-    out = pushed.copy()
-    out[:3, 3] = grasp[:3, 3] + (pushed[:3, 3] - grasp[:3, 3]) * (d / d_push)
-    return out
+    return _push_to(grasp, pushed, float(np.clip(room, 0.0, d_push)))
 
 
 def limit_push_at_palm(grasp: np.ndarray, pushed: np.ndarray, palm: np.ndarray, clearance_m: float) -> np.ndarray:
@@ -121,9 +129,7 @@ def limit_push_at_palm(grasp: np.ndarray, pushed: np.ndarray, palm: np.ndarray, 
     if ok.all():
         return pushed
     d = float(steps[np.argmin(ok)] - 0.002) if ok[0] else 0.0  # the last step still clear
-    out = pushed.copy()
-    out[:3, 3] = grasp[:3, 3] + max(d, 0.0) * direction
-    return out
+    return _push_to(grasp, pushed, max(d, 0.0))
 
 
 @dataclass(frozen=True)
@@ -232,14 +238,14 @@ class Planner:
             if not sel.found or sel.key != self.prev_key:
                 # the previous choice failed its checks this tick: hold it briefly rather than
                 # drop to tracking or switch to another grasp (see _hold_choice)
-                held = self._hold_choice(now_ns, sel, clouds)
+                held = self._hold_choice(now_ns, sel)
                 if held is not sel and sel.found:
                     self.metrics.count("switch_deferred")
                 sel = held
-            if sel.found and sel.n_checked != -1:
+            if sel.found and sel.path_kind != HELD:
                 self.prev_standoff, self.prev_key = sel.standoff, sel.key
                 self._found = (sel, now_ns)
-        self.held = sel is not None and sel.found and sel.n_checked == -1
+        self.held = sel is not None and sel.found and sel.path_kind == HELD
         self.selection = sel
 
         obs = self._observation(now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q)
@@ -256,7 +262,7 @@ class Planner:
         status = self._status(now_ns, decision, sel)
         return TickResult(command, status, decision, sel, fresh)
 
-    def _hold_choice(self, now_ns: int, other: Selection, clouds: m.HandObjectClouds) -> Selection:
+    def _hold_choice(self, now_ns: int, other: Selection) -> Selection:
         """The previous choice failed its checks this tick: keep approaching it, briefly.
 
         The checks fail transiently while the arm moves in (a joint-space line that grazes the
@@ -277,7 +283,7 @@ class Planner:
             return other
         old = self._found[0]
         self.metrics.count("held_choice")
-        return replace(old, path=None, path_kind="held", n_checked=-1, rejected=dict(other.rejected))
+        return replace(old, path=None, path_kind=HELD, rejected=dict(other.rejected))
 
     def _smoothed_set(self, now_ns: int, grasps: m.GraspSet, clouds: m.HandObjectClouds):
         """The grasp set as selection sees it: smoothed per grasp id, plus the remembered choice.
@@ -348,7 +354,7 @@ class Planner:
         mode, target, retreat, path, grasp_id = intent.mode, None, None, None, None
         if intent.target == "standoff" and sel is not None and sel.found:
             target, grasp_id = sel.standoff, sel.grasp_id
-            if sel.path_kind == "held" and self._rrt_path is not None and self._rrt_path[0] == sel.key:
+            if sel.path_kind == HELD and self._rrt_path is not None and self._rrt_path[0] == sel.key:
                 mode, path = "follow_path", self._rrt_path[1]  # keep following the checked path
             elif sel.path_kind == "rrt":
                 # the straight line is blocked: follow the checked path, the same one every tick
