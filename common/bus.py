@@ -218,11 +218,13 @@ class Subscription(Generic[M]):
 class Publisher(Generic[M]):
     """Typed publisher with the key's quality of service from `common.keys.QOS`."""
 
-    def __init__(self, session: zenoh.Session, key: str, cls: type[M], express: bool, suffix: str = ""):
+    def __init__(self, session: zenoh.Session, key: str, cls: type[M], express: bool | None = None,
+                 suffix: str = ""):
         self.key = key
         self.cls = cls
         self.sent = 0
-        priority, congestion = QOS.get(suffix, DEFAULT_QOS)
+        priority, congestion, key_express = QOS.get(suffix, DEFAULT_QOS)
+        express = key_express if express is None else express
         self._pub = session.declare_publisher(
             key,
             priority=getattr(zenoh.Priority, priority),
@@ -290,7 +292,8 @@ class Bus:
         self.subscriptions.append(sub)
         return sub
 
-    def publisher(self, suffix: str, cls: type[M], express: bool = True) -> Publisher[M]:
+    def publisher(self, suffix: str, cls: type[M], express: bool | None = None) -> Publisher[M]:
+        """Typed publisher on <cell>/<suffix>; express None = the key's QOS entry."""
         pub: Publisher[M] = Publisher(self.session, self.keys.key(suffix), cls, express, suffix)
         self.publishers.append(pub)
         return pub

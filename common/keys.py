@@ -37,24 +37,29 @@ HEALTH_PREFIX = "health/"
 ACTUATING = ("planner/command", "robot/command", "robot/gripper", "control/estop")
 
 
-# Quality of service per key suffix: (priority, congestion control), zenoh's names.
+# Quality of service per key suffix: (priority, congestion control, express), zenoh's names.
 # Rare messages that must not be lost (episode events, status, estop) block briefly rather than
 # drop; the control loop's streams get the highest priorities so camera frames sharing a link
 # never crowd them out; bulk sensor data is low priority and may drop under congestion.
-QOS: dict[str, tuple[str, str]] = {
-    "control/estop": ("REAL_TIME", "BLOCK"),
-    "robot/command": ("REAL_TIME", "DROP"),
-    "robot/gripper": ("REAL_TIME", "BLOCK"),
-    "robot/state": ("INTERACTIVE_HIGH", "DROP"),
-    "planner/command": ("INTERACTIVE_HIGH", "DROP"),
-    "clock": ("INTERACTIVE_HIGH", "DROP"),
-    "planner/status": ("INTERACTIVE_LOW", "BLOCK"),
-    "control/status": ("INTERACTIVE_LOW", "BLOCK"),
-    "sim/episode": ("INTERACTIVE_LOW", "BLOCK"),
-    "camera/rgbd": ("DATA_LOW", "DROP"),
-    "sim/truth": ("DATA_LOW", "DROP"),
+# Express (send at once, one tx batch per message) suits the rare and the latency-critical
+# keys. robot/state is neither rare nor alone: at 250-1000 Hz an express state takes a whole
+# batch of the 16 in a link's queue, and a tx task stalled for 16 ms on a busy machine drops
+# the next ones (bench/bus.py lost 67 of 60,000 that way); non-express states share batches,
+# hundreds to a batch, and none was lost, at the same median latency (bench/README.md, bus).
+QOS: dict[str, tuple[str, str, bool]] = {
+    "control/estop": ("REAL_TIME", "BLOCK", True),
+    "robot/command": ("REAL_TIME", "DROP", True),
+    "robot/gripper": ("REAL_TIME", "BLOCK", True),
+    "robot/state": ("INTERACTIVE_HIGH", "DROP", False),
+    "planner/command": ("INTERACTIVE_HIGH", "DROP", True),
+    "clock": ("INTERACTIVE_HIGH", "DROP", True),
+    "planner/status": ("INTERACTIVE_LOW", "BLOCK", True),
+    "control/status": ("INTERACTIVE_LOW", "BLOCK", True),
+    "sim/episode": ("INTERACTIVE_LOW", "BLOCK", True),
+    "camera/rgbd": ("DATA_LOW", "DROP", False),
+    "sim/truth": ("DATA_LOW", "DROP", False),
 }
-DEFAULT_QOS = ("DATA", "DROP")
+DEFAULT_QOS = ("DATA", "DROP", True)
 
 
 @dataclass(frozen=True)

@@ -205,10 +205,10 @@ class SimService(Service):
         self.sub_gripper = b.subscribe("robot/gripper", m.GripperCommand, queue=16)
         self.pub_clock = b.publisher("clock", m.Clock)
         self.pub_state = b.publisher("robot/state", m.RobotState)
-        self.pub_rgbd = b.publisher("camera/rgbd", m.RgbdFrame, express=False)
+        self.pub_rgbd = b.publisher("camera/rgbd", m.RgbdFrame)
         self.pub_body = b.publisher("camera/body", m.BodyFrame)
         self.pub_episode = b.publisher("sim/episode", m.EpisodeEvent)
-        self.pub_truth = b.publisher("sim/truth", m.GroundTruth, express=False) if self.cfg.truth else None
+        self.pub_truth = b.publisher("sim/truth", m.GroundTruth) if self.cfg.truth else None
         w, h = self.cfg.camera.size
         self.width, self.height = w, h
         self.intrinsics = intrinsics_from_fovy(w, h, self.cfg.camera.fovy_deg)
