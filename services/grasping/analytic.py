@@ -11,8 +11,14 @@ Method (numpy + scipy's KD-tree; no training):
   a = p_j - p_i), and tangent pinches (a random direction in the tangent plane at p_i, c = the
   middle of the points' extent along it): a single camera rarely sees both faces a finger pair
   touches on a box, but it sees the silhouette of the face it looks at;
-- for each contact, grasp frames with y = a (Franka's closing axis) and several approach
-  directions z around a, the first one as close as possible to the preferred approach: from
+- edge pinches for sheets (a plate, a letter, a towel: the whole seen surface is thin and
+  flat, `is_sheet`): at points on the boundary of the seen surface, the closing axis along the
+  surface normal and the approach in the surface's plane, from outside the edge inward, so the
+  fingers straddle the sheet. Only for sheets: behind the edge of a thick object's face the far
+  finger would sit inside the object, where no point (seen or mirrored) can tell (on the bench
+  they took the cereal box and the plastic container from 0.5 to 0.0);
+- for each antipodal or tangent contact, grasp frames with y = a (Franka's closing axis) and
+  several approach directions z around a, the first one as close as possible to the preferred approach: from
   the robot's side and not from behind the human hand;
 - a grasp is rejected when the open gripper (fingers at the maximum opening, the palm) or the
   approach corridor behind it meets object points, or comes within `hand_margin` of a hand
@@ -41,6 +47,11 @@ class AnalyticParams:
     normal_k: int = 12
     pair_samples: int = 96          # seed points for antipodal pairs per sampling call
     tangent_samples: int = 64       # seed points for tangent pinches per sampling call
+    edge_samples: int = 64          # seed points tested for edge pinches per sampling call
+    edge_k: int = 16                # neighbours that decide whether a seed lies on an edge
+    # how far inside the edge the contact centre sits (m): the pads overlap the sheet by about
+    # this much plus half their length, and the palm stays clear of the edge
+    edge_inset: tuple[float, float] = (0.011, 0.02)
     n_approach: int = 6             # approach directions tried around each closing axis
     friction_cone_deg: float = 25.0
     contact_depth: float = 0.0854   # hand-frame z at which the contact centre sits (pad middle)
@@ -58,6 +69,16 @@ class AnalyticParams:
     # unseen back (see complete_back). None: no completion, normals point away from the centroid.
     viewpoint: tuple[float, float, float] | None = (0.30, -0.85, 0.50)
     complete_back: bool = True
+    # A seen surface this flat (RMS thickness, and thickness over the second extent) is a sheet
+    # (a plate, a letter, a towel): its back is right behind it, and mirroring it at the depth of
+    # its deepest point would invent a slab that blocks every grasp of its edge.
+    sheet_thickness: float = 0.008
+    sheet_ratio: float = 0.12
+    # The extent of the object along a closing axis that points away from the camera is half a
+    # guess (the mirrored back): that much more room (m, times |closing axis . view direction|)
+    # is required between the object and the open fingers. Closing axes across the view are
+    # measured on the silhouette and need none.
+    unseen_width_margin: float = 0.012
 
 
 @dataclass(frozen=True)
@@ -71,6 +92,7 @@ class Frame:
     preferred_approach: np.ndarray  # (3,) unit vector the approach axis z should align with
     raw: np.ndarray          # (M, 3) the observed object points only (what a learned model sees)
     observed: np.ndarray     # (N,) bool: points[i] was seen (False: mirrored back-side guess)
+    sheet: bool = False      # the seen surface is a thin sheet (`is_sheet`): no back guessed
 
 
 def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -145,6 +167,14 @@ def complete_back(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray
     return mirrored, m_normals
 
 
+def is_sheet(points: np.ndarray, params: AnalyticParams) -> bool:
+    """True when the points lie on a thin, wide surface (see AnalyticParams.sheet_thickness)."""
+    if len(points) < 10:
+        return False
+    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False) / np.sqrt(len(points))
+    return bool(sv[2] < params.sheet_thickness and sv[2] < params.sheet_ratio * sv[1])
+
+
 def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np.ndarray | None,
                   params: AnalyticParams, rng: np.random.Generator) -> Frame:
     obj = np.asarray(object_points, np.float64).reshape(-1, 3)
@@ -155,6 +185,7 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         pts = voxel_downsample(raw, params.voxel) if len(raw) >= 3 else raw
         normals = estimate_normals(pts, params.normal_k)
         observed = np.ones(len(pts), bool)
+        sheet = is_sheet(pts, params)
     else:
         eye = np.asarray(params.viewpoint, float)
         # the visible surface faces the camera: that orients the normals of a partial cloud
@@ -164,12 +195,13 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         flip = np.einsum("ni,ni->n", normals, eye - pts) < 0
         normals[flip] *= -1
         observed = np.ones(len(pts), bool)
-        if params.complete_back:
+        sheet = is_sheet(pts, params)
+        if params.complete_back and not sheet:
             back, back_n = complete_back(pts, normals, eye)
             pts, normals = np.concatenate([pts, back]), np.concatenate([normals, back_n])
             observed = np.r_[observed, np.zeros(len(back), bool)]
     c = pts[observed].mean(axis=0) if len(pts) else np.zeros(3)
-    return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), raw, observed)
+    return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), raw, observed, sheet)
 
 
 # --- candidates --------------------------------------------------------------------------------
@@ -223,6 +255,38 @@ def _tangent_contacts(frame: Frame, rng: np.random.Generator, params: AnalyticPa
     return centres[ok], a[ok], -nn[ok]
 
 
+def edge_pinches(frame: Frame, rng: np.random.Generator, params: AnalyticParams) -> np.ndarray:
+    """Hand poses (E, 4, 4) pinching the seen surface at its edge: y along the surface normal, z
+    in the surface's plane pointing inward (from outside the edge), the contact centre
+    `edge_inset` inside the edge. A seed is on an edge when its neighbours' centroid, in its
+    tangent plane, lies well off the seed (inside the surface, the neighbours surround it)."""
+    obs = np.flatnonzero(frame.observed)
+    if len(obs) < params.edge_k + 1:
+        return np.zeros((0, 4, 4))
+    pts, nrm = frame.points[obs], frame.normals[obs]
+    tree = cKDTree(pts)
+    seeds = rng.choice(len(pts), min(params.edge_samples, len(pts)), replace=False)
+    dist, idx = tree.query(pts[seeds], k=params.edge_k + 1)
+    p, n = pts[seeds], nrm[seeds]
+    off = pts[idx[:, 1:]].mean(axis=1) - p
+    off = off - np.einsum("si,si->s", off, n)[:, None] * n
+    radius = dist[:, 1:].mean(axis=1)
+    on_edge = np.linalg.norm(off, axis=1) > 0.35 * np.maximum(radius, 1e-6)
+    if not on_edge.any():
+        return np.zeros((0, 4, 4))
+    p, n, inward = p[on_edge], n[on_edge], _unit(off[on_edge])
+    inset = rng.uniform(*params.edge_inset, size=len(p))
+    # the finger pads straddle the sheet: the contact line lies half a sheet under the surface
+    centre = p + inset[:, None] * inward - 0.002 * n
+    y, z = n, inward
+    x = np.cross(y, z)
+    T = np.zeros((len(p), 4, 4))
+    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = x, y, z
+    T[:, :3, 3] = centre - params.contact_depth * z
+    T[:, 3, 3] = 1.0
+    return T
+
+
 def _frames_around(centres: np.ndarray, axes: np.ndarray, pref: np.ndarray, n_approach: int,
                    contact_depth: np.ndarray) -> np.ndarray:
     """Hand poses (C * n_approach, 4, 4): y = closing axis, z = approach directions around it,
@@ -257,11 +321,13 @@ def candidate_poses(frame: Frame, rng: np.random.Generator, params: AnalyticPara
     c1, a1, _ = _antipodal_contacts(frame, rng, params)
     c2, a2, _ = _tangent_contacts(frame, rng, params)
     centres, axes = np.concatenate([c1, c2]), np.concatenate([a1, a2])
+    edges = edge_pinches(frame, rng, params) if params.edge_samples and frame.sheet else np.zeros((0, 4, 4))
     if not len(centres):
-        return np.zeros((0, 4, 4))
+        return edges
     # a little depth variety: the refinement only moves grasps by a few centimetres
     depth = params.contact_depth + rng.uniform(-0.01, 0.01, size=len(centres))
-    return _frames_around(centres, axes, frame.preferred_approach, params.n_approach, depth)
+    return np.concatenate([_frames_around(centres, axes, frame.preferred_approach, params.n_approach, depth),
+                           edges])
 
 
 # --- evaluation ----------------------------------------------------------------------------------
@@ -365,6 +431,16 @@ def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geome
     return _Geometry(collide, n_in, width, xc, yc, zc, 0.5 * (a_lo + a_hi))
 
 
+def _width_needed(frame: Frame, poses: np.ndarray, g: _Geometry, params: AnalyticParams) -> np.ndarray:
+    """(G,) the opening a grasp needs: the measured width, plus `unseen_width_margin` in
+    proportion to how much the closing axis looks along the camera's view (that extent is
+    partly the mirrored guess). A sheet has no guessed back."""
+    if params.viewpoint is None or frame.sheet or not params.unseen_width_margin:
+        return g.width
+    view = _unit(frame.centroid - np.asarray(params.viewpoint, float))
+    return g.width + params.unseen_width_margin * np.abs(poses[:, :3, 1] @ view)
+
+
 def score(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.ndarray, np.ndarray]:
     """f(g) in [0, 1] for each pose on this frame's object cloud (0 = collides or holds nothing),
     and the width the gripper would close to. Hand collisions are not scored here
@@ -379,9 +455,10 @@ def score(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.n
     pref = 0.5 + 0.25 * (1.0 + poses[:, :3, 2] @ frame.preferred_approach)
     # room between the object and each open finger: depth noise and a slightly wrong guess of
     # the unseen back make a grasp that fills the opening collide
-    room = np.clip((gr.MAX_WIDTH - g.width - 0.004) / 0.016, 0.0, 1.0)
+    need = _width_needed(frame, poses, g, params)
+    room = np.clip((gr.MAX_WIDTH - need - 0.004) / 0.016, 0.0, 1.0)
     s = (0.2 + 0.8 * g.antipodal) * fill * centring * pref * (0.3 + 0.7 * room)
-    ok = (~g.collide) & (g.n_in >= params.min_points_in_region) & (g.width < gr.MAX_WIDTH - 0.004)
+    ok = (~g.collide) & (g.n_in >= params.min_points_in_region) & (need < gr.MAX_WIDTH - 0.004)
     return np.where(ok, s, 0.0), np.clip(g.width, 0.0, gr.MAX_WIDTH)
 
 
@@ -393,7 +470,8 @@ def object_gate(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tupl
     if not G or not len(frame.points):
         return np.zeros(G), np.zeros(G)
     g = _geometry(frame, poses, params)
-    ok = (~g.collide) & (g.n_in >= params.min_points_in_region) & (g.width < gr.MAX_WIDTH - 0.004)
+    need = _width_needed(frame, poses, g, params)
+    ok = (~g.collide) & (g.n_in >= params.min_points_in_region) & (need < gr.MAX_WIDTH - 0.004)
     return ok.astype(np.float64), np.clip(g.width, 0.0, gr.MAX_WIDTH)
 
 

@@ -27,7 +27,12 @@ class GraspingConfig(ServiceConfig):
     n_grasps: int = Field(default=200, ge=1, le=2000, description="grasps kept and refined per frame")
     publish_best: int = Field(default=100, ge=1, le=2000, description="grasps published, best first")
     perturb_m: float = Field(default=0.02, ge=0, description="half-range of the uniform translation perturbation")
-    min_score: float = Field(default=0.05, ge=0, le=1, description="grasps scoring below this on a new cloud are dropped")
+    min_score: float = Field(default=0.05, ge=0, le=1,
+                             description="grasps scoring below this on low_frames_to_drop consecutive clouds are dropped")
+    low_frames_to_drop: int = Field(
+        default=2, ge=1,
+        description="consecutive low-scoring clouds before a grasp is dropped (1: at once; one low frame is "
+                    "mostly sensor noise, and dropping the best grasp on it made the best grasp jump)")
     resample_below: int = Field(default=50, ge=0, description="resample from the sampler when fewer grasps survive")
     resample_min: int = Field(default=10, ge=0, description="fewer survivors than this: resample on this frame")
     resample_every: int = Field(default=5, ge=1, description="otherwise resample at most every this many frames")
@@ -35,7 +40,7 @@ class GraspingConfig(ServiceConfig):
         default=4.0, gt=0,
         description="1 = paper eq. 1 exactly; > 1 accepts worse perturbations with (f'/f)^power (tempered MH): "
                     "a still object then gives a still best grasp (bench/grasping.py jitter)")
-    keep_best_margin: float = Field(default=0.3, ge=0, le=1,
+    keep_best_margin: float = Field(default=0.4, ge=0, le=1,
                                     description="last frame's best stays first while within this fraction of the top")
     hand_margin: float = Field(default=0.01, ge=0, description="clearance (m) of the gripper from hand points")
     camera_position: tuple[float, float, float] | None = Field(

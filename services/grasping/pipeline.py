@@ -203,7 +203,8 @@ def pipeline_from_config(cfg) -> GraspPipeline:
     params = PipelineParams(
         refine=RefineParams(n_grasps=cfg.n_grasps, perturb_m=cfg.perturb_m, min_score=cfg.min_score,
                             resample_below=cfg.resample_below, resample_min=cfg.resample_min,
-                            resample_every=cfg.resample_every, acceptance_power=cfg.acceptance_power),
+                            resample_every=cfg.resample_every, acceptance_power=cfg.acceptance_power,
+                            low_frames_to_drop=cfg.low_frames_to_drop),
         keep_best_margin=cfg.keep_best_margin,
         analytic=a_params,
         follow_palm=cfg.follow_palm,

@@ -10,8 +10,11 @@ One step, for every grasp g of the last set:
   2. f(g) and f(g') on the NEW cloud; keep g' with probability min(f(g') / f(g), 1)
      (f(g) floored at `eps`, as the original 6-DOF GraspNet code does), else keep g; an
      `acceptance_power` above 1 tempers the ratio (see RefineParams);
-  3. drop grasps that collide with the hand cloud (paper) and grasps whose score on the new cloud
-     fell below `min_score` (they no longer grasp anything: the object moved away from them);
+  3. drop grasps that collide with the hand cloud (paper), at once, and grasps whose score stayed
+     below `min_score` for `low_frames_to_drop` consecutive clouds (they no longer grasp
+     anything: the object moved away from them). One low frame is usually a noise point in the
+     gripper or a hole in the cloud: dropping the best grasp on it was the main cause of the best
+     grasp jumping on a still object (bench/grasping.py jitter);
   4. when fewer than `resample_below` survive, top the set up to `n_grasps` from the sampler
      (fast hand motion), giving the new grasps fresh ids.
 Ids are stable: a grasp keeps its id through accepted perturbations for as long as it survives.
@@ -34,12 +37,18 @@ SampleFn = Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray, np
 
 @dataclass(frozen=True)
 class GraspState:
-    """A grasp set: hand-frame poses in base, evaluator scores, opening widths, stable ids."""
+    """A grasp set: hand-frame poses in base, evaluator scores, opening widths, stable ids, and
+    how many consecutive clouds each grasp has scored below `min_score` (None: zero for all)."""
 
     poses: np.ndarray
     scores: np.ndarray
     widths: np.ndarray
     ids: np.ndarray
+    low_frames: np.ndarray | None = None
+
+    @property
+    def lows(self) -> np.ndarray:
+        return np.zeros(len(self.ids), np.int64) if self.low_frames is None else self.low_frames
 
     @staticmethod
     def empty() -> "GraspState":
@@ -49,12 +58,13 @@ class GraspState:
         return len(self.ids)
 
     def take(self, idx: np.ndarray) -> "GraspState":
-        return GraspState(self.poses[idx], self.scores[idx], self.widths[idx], self.ids[idx])
+        return GraspState(self.poses[idx], self.scores[idx], self.widths[idx], self.ids[idx], self.lows[idx])
 
     def concat(self, other: "GraspState") -> "GraspState":
         return GraspState(
             np.concatenate([self.poses, other.poses]), np.concatenate([self.scores, other.scores]),
             np.concatenate([self.widths, other.widths]), np.concatenate([self.ids, other.ids]),
+            np.concatenate([self.lows, other.lows]),
         )
 
     def sorted(self) -> "GraspState":
@@ -82,6 +92,8 @@ class RefineParams:
     # 1.0 is eq. 1 exactly. Above 1 the chain targets f^power instead of f (tempered MH): it
     # stays nearer the evaluator's maxima, so a still object gives a still best grasp.
     acceptance_power: float = 1.0
+    # consecutive clouds below min_score before a grasp is dropped (1: on the first low cloud)
+    low_frames_to_drop: int = 1
 
 
 @dataclass(frozen=True)
@@ -139,11 +151,14 @@ def refine_step(
             np.where(acc, f_new, f_old),
             np.where(acc, w_new, w_old),
             state.ids.copy(),
+            state.lows,
         )
     dropped_hand = dropped_low = 0
     if len(state):
         hit = np.asarray(hand_collision(state.poses), bool)
-        low = ~hit & (state.scores < params.min_score)
+        lows = np.where(state.scores < params.min_score, state.lows + 1, 0)
+        state = replace(state, low_frames=lows)
+        low = ~hit & (lows >= max(params.low_frames_to_drop, 1))
         dropped_hand, dropped_low = int(hit.sum()), int(low.sum())
         state = state.take(~(hit | low))
     resampled = 0

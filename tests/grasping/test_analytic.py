@@ -140,3 +140,32 @@ def test_sampler_prefers_approaching_from_the_robot_side(bottle, rng):
     # and never from behind the hand: the gripper sits on the object's side away from the palm
     gripper_pos = poses[:10, :3, 3]
     assert np.all(np.linalg.norm(gripper_pos - palm[:3, 3], axis=1) > 0.05)
+
+
+def _sheet(rng, n=900, half=(0.12, 0.09)):
+    """A thin tilted sheet (a letter or a plate seen from the camera side), 1 mm noise."""
+    u = rng.uniform(-1, 1, (n, 2)) * np.asarray(half)
+    R = np.array([[1, 0, 0], [0, np.cos(0.4), -np.sin(0.4)], [0, np.sin(0.4), np.cos(0.4)]])
+    local = np.c_[u, rng.normal(0, 0.001, n)]
+    return (local @ R.T + [0.6, 0.0, 0.4]).astype(np.float32), R[:, 2]
+
+
+def test_a_sheet_is_not_given_a_mirrored_back_and_is_pinched_at_its_edge(rng):
+    pts, normal = _sheet(rng)
+    params = analytic.AnalyticParams()
+    assert analytic.is_sheet(pts.astype(float), params)
+    assert not analytic.is_sheet(box_cloud([0.6, 0, 0.4], [0.04, 0.06, 0.08], 300, [0.3, 0.85, -0.1], rng), params)
+    frame = analytic.prepare_frame(pts, np.zeros((0, 3)), None, params, rng)
+    assert frame.observed.all()  # no invented back slab
+    # the antipodal and tangent candidates cannot hold a 24 x 18 cm sheet; the edge pinches can
+    edges = analytic.edge_pinches(frame, rng, params)
+    assert len(edges) > 0
+    # closing axis along the sheet's normal, approach in its plane
+    assert np.all(np.abs(edges[:, :3, 1] @ normal) > 0.95)
+    assert np.all(np.abs(edges[:, :3, 2] @ normal) < 0.3)
+    s, w = analytic.score(frame, edges, params)
+    assert (s > 0).sum() >= len(edges) // 3
+    assert np.all(w[s > 0] < 0.02)  # closes on the sheet's thickness
+    # and the sampler returns grasps for it
+    p, s, _ = analytic.sample(frame, 50, rng, params)
+    assert len(p) > 0 and np.all(s > 0)

@@ -160,3 +160,23 @@ def test_resampling_is_rate_limited_between_min_and_threshold():
     few = state.take(np.arange(5))
     refine_step(few, score, hand, sample, rng, params, 20, frames_since_resample=0)
     assert calls == [20, 35]  # under the minimum: resampled at once
+
+
+def test_a_grasp_survives_one_low_frame_and_is_dropped_after_low_frames_to_drop():
+    state = _state(4)
+
+    def score(poses):  # grasps 1 and 2 (told by their x) score 0: a noise point in the gripper
+        k = np.rint(poses[:, 0, 3] / 0.1 * 3).astype(int)
+        return np.where(np.isin(k, [1, 2]), 0.0, 0.5), np.full(len(poses), 0.03)
+
+    params = RefineParams(n_grasps=4, perturb_m=0.0, resample_below=0, low_frames_to_drop=2)
+    res = refine_step(state, score, _no_hand, _no_sample, np.random.default_rng(0), params, next_id=4)
+    assert len(res.state) == 4 and res.dropped_low == 0
+    assert sorted(res.state.ids[res.state.lows == 1].tolist()) == [1, 2]
+    # a second low cloud in a row drops them; a good cloud in between resets the count
+    res2 = refine_step(res.state, score, _no_hand, _no_sample, np.random.default_rng(1), params, next_id=4)
+    assert sorted(res2.state.ids.tolist()) == [0, 3] and res2.dropped_low == 2
+    # the paper's rule (drop at once) is low_frames_to_drop = 1
+    res1 = refine_step(state, score, _no_hand, _no_sample, np.random.default_rng(0),
+                       RefineParams(n_grasps=4, perturb_m=0.0, resample_below=0), next_id=4)
+    assert sorted(res1.state.ids.tolist()) == [0, 3]
