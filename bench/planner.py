@@ -486,10 +486,12 @@ class SimScenes:
 
 def oracle_feasible(planner: Planner, grasps: m.GraspSet, clouds: m.HandObjectClouds, q: np.ndarray,
                     rng) -> bool:
-    """Is any candidate feasible? Every candidate, IK from 4 seeds, RRT allowed for each."""
+    """Is any candidate feasible? Every candidate, IK from 4 seeds (100 iterations each), RRT
+    allowed for each, no tick time budget (the planner's 40 ms budget used to end the oracle's
+    own search too, so scenes it had not finished counted as infeasible)."""
     cfg = planner.config
     p = CheckParams(**{**cfg.checks.model_dump(), "max_checked": 10_000, "max_rrt_per_tick": 10_000,
-                       "rrt_time_s": 0.2})
+                       "rrt_time_s": 0.2, "tick_budget_s": 1e9, "ik_iters": 100})
     chk = RobotChecker(p, kin=planner.kin, spheres=planner.checker.spheres)
     from services.planner.planner import subsample
 
