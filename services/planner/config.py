@@ -60,6 +60,8 @@ class ChecksConfig(_Section):
     table: tuple[float, float, float, float, float] = Field((-0.30, 1.00, -0.70, 0.70, 0.0), description="table top x_min, x_max, y_min, y_max, z in base (the sim's cell)")
     table_clearance_m: float = Field(0.02, ge=0, description="arm-to-table clearance")
     tick_budget_s: float = Field(0.04, gt=0, description="candidate checks per tick stop after this (at least one is checked; no RRT starts past it): the loop keeps its 15 Hz")
+    precheck_margin_m: float = Field(0.003, ge=0, description="the checks that need no IK (the gripper's spheres at the standoff and along the grasp line, from the poses alone) reject only what misses its clearance by more than this (ours: covers the IK and line-walk tolerances; the exact checks decide the rest)")
+    ik_first_iters: int = Field(8, ge=1, description="IK iterations every batched target gets first; the unconverged get the rest of ik_iters only when the checks reach one of them (ours: converging standoffs need at most 7 on the sim scenes)")
 
 
 class TaskConfig(_Section):

@@ -44,8 +44,15 @@ the printed text cannot be taken literally:
      from the nearest pose of a `SeedBank` of well-conditioned configurations (built by FK at
      start-up, fed with solutions). ``ik_mode="paper"``: one `solve_ik_one` per candidate in
      cost order with a per-call time limit, as Trac-IK was used: the paper-profile baseline.
-     Before any IK, open-gripper sample points at each standoff are checked against the hand
-     points (a k-d tree), a cheap necessary condition of the clearance below.
+     Batched IK runs in two rounds: ``ik_first_iters`` (8) for every target of a batch, the rest
+     of ``ik_iters`` for the unconverged only once the checks reach one of them.
+     Before any IK (`RobotChecker.prefilter`, on blocks of candidates in cost order, 32 then 4x
+     bigger): the checks that need only the poses, each a necessary condition of an exact check
+     below, so IK and line walks go only to candidates that can pass: open-gripper sample points
+     and the sphere model's gripper spheres at the standoff (clearance 2), the gripper and the
+     closing region at the grasp pose (checks 2 and 5, exact), and the gripper spheres at the
+     grasp line's samples up to the grasp (check 4). The sphere tests reject only what misses
+     its clearance by more than ``precheck_margin_m`` (3 mm, the IK and line-walk tolerances).
   2. The standoff configuration keeps ``standoff_clearance_m`` (5 cm) from every hand point
      (the arm and hand spheres of `common.robot.collision.SphereModel`), ``table_clearance_m``
      from the table and is free of self-collision; the open gripper at the grasp pose does not
@@ -284,6 +291,8 @@ class CheckParams:
     table: tuple[float, float, float, float, float] = (-0.30, 1.00, -0.70, 0.70, 0.0)
     table_clearance_m: float = 0.02
     tick_budget_s: float = 0.04
+    precheck_margin_m: float = 0.003
+    ik_first_iters: int = 8
 
 
 class SeedBank:
@@ -392,8 +401,25 @@ class RobotChecker:
         self._rrt_backoff: dict[tuple[int, bool], int] = {}  # key -> ticks left without RRT
         self.last_ik_s = 0.0
         self._rng = np.random.default_rng(0)
+        self._q_clearance: float | None = None  # clearance of the current configuration, per update
+        self._grip_c, self._grip_r = self._gripper_spheres()
         self.bank = SeedBank()
         self._prime_bank()
+
+    def _gripper_spheres(self) -> tuple[np.ndarray, np.ndarray]:
+        """The sphere model's spheres of the hand and both (locked-open) fingers, centres (G, 3)
+        in the hand frame and radii (G,): rigid with the hand frame whatever q is, so the
+        gripper's part of a clearance test needs a hand pose, not a configuration."""
+        sm = self.spheres
+        frames = self.kin.fk_all(np.asarray(self.kin.limits.q_home, dtype=np.float64))
+        T_hand = frames["hand"]
+        idx = [s for s, link in enumerate(sm.sphere_links) if link in ("hand", "left_finger", "right_finger")]
+        centres = []
+        for s in idx:
+            T = frames[sm.sphere_links[s]]
+            c = T[:3, :3] @ sm.local_centers[s] + T[:3, 3]
+            centres.append(T_hand[:3, :3].T @ (c - T_hand[:3, 3]))
+        return np.array(centres).reshape(-1, 3), np.asarray(sm.radii[idx], dtype=np.float64)
 
     def _prime_bank(self, n: int = 40000) -> None:
         """Seed the bank with well-conditioned configurations whose hand is in the handover zone.
@@ -442,8 +468,26 @@ class RobotChecker:
         self.hand = np.asarray(hand_points, dtype=np.float64).reshape(-1, 3)
         self.index = PointIndex(self.hand)
         self._tree = self.index.tree
+        self._q_clearance = None
 
     # -- pieces, each usable alone (tests, bench) --
+
+    def gripper_clearance(self, T: np.ndarray, upto: float = np.inf) -> np.ndarray:
+        """Smallest signed distance (m) of the gripper's spheres (palm and open fingers, as in the
+        sphere model) to the hand points, for hand poses T (N, 4, 4). Clearances beyond ``upto``
+        come back as inf (the k-d tree stops looking there)."""
+        T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+        if self._tree is None or not len(T):
+            return np.full(len(T), np.inf)
+        pts = (np.matmul(T[:, :3, :3], self._grip_c.T) + T[:, :3, 3:]).transpose(0, 2, 1)  # (N, G, 3)
+        d, _ = self._tree.query(pts.reshape(-1, 3), k=1, distance_upper_bound=upto + float(self._grip_r.max()))
+        return (d.reshape(len(T), -1) - self._grip_r).min(axis=1)
+
+    def current_clearance(self) -> float:
+        """clearance() of the current configuration, computed once per update()."""
+        if self._q_clearance is None:
+            self._q_clearance = float(self.clearance(self.q[None])[0])
+        return self._q_clearance
 
     def clearance(self, Q: np.ndarray) -> np.ndarray:
         """Smallest signed distance (m) of the arm spheres to the hand points, per row of Q (K, 7)."""
@@ -471,7 +515,13 @@ class RobotChecker:
             ok &= ~self.spheres.self_collision_batch(Q, pts=pts)
         return ok
 
-    def ik_batch(self, targets: np.ndarray, keys: list[tuple[int, bool]]) -> tuple[np.ndarray, np.ndarray]:
+    def ik_batch(self, targets: np.ndarray, keys: list[tuple[int, bool]], max_iters: int | None = None,
+                 final: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Batched IK of standoffs (M, 4, 4) for candidate keys: (Q (M, 7), converged (M,)).
+
+        ``max_iters`` defaults to ``ik_iters``. ``final=False`` is a first round: what did not
+        converge keeps its progress as its seed without counting as a failed tick, and a call
+        with ``final=True`` on those keys goes on from there (the rest of the iterations)."""
         from common.robot.ik import solve_ik
 
         seeds = np.empty((len(targets), 7))
@@ -492,8 +542,8 @@ class RobotChecker:
                 seeds[r] = s
         t0 = time.perf_counter()
         res = solve_ik(self.kin, targets, seeds, frame="hand", pos_tol=self.p.ik_pos_tol_m,
-                       rot_tol=self.p.ik_rot_tol_rad, max_iters=self.p.ik_iters,
-                       restarts=self.p.ik_restarts, rng=self._rng)
+                       rot_tol=self.p.ik_rot_tol_rad, max_iters=self.p.ik_iters if max_iters is None else max_iters,
+                       restarts=self.p.ik_restarts if final else 0, rng=self._rng)
         self.last_ik_s = time.perf_counter() - t0
         ok = np.asarray(res.success, dtype=bool)
         # anytime IK: a target that did not converge keeps its progress as next tick's seed (the
@@ -502,6 +552,8 @@ class RobotChecker:
             if ok[r]:
                 self._seeds[k] = res.q[r]
                 self._fails.pop(k, None)
+            elif not final:
+                self._seeds[k] = res.q[r]
             else:
                 n_fail = self._fails.get(k, 0) + 1
                 self._fails[k] = n_fail
@@ -540,7 +592,7 @@ class RobotChecker:
 
         need = self.p.path_clearance_m - slack
         if len(self.hand):
-            need = max(0.0, min(need, float(self.clearance(self.q[None])[0]) - 0.005))
+            need = max(0.0, min(need, self.current_clearance() - 0.005))
         checker = _Validity(self, need)
         if paths.straight_line_free(self.q, q_goal, checker, step=self.p.path_step_rad):
             return np.stack([self.q, q_goal]), "straight"
@@ -629,6 +681,66 @@ class RobotChecker:
 
     # -- the checker --
 
+    def prefilter(self, cands: Candidates, order: np.ndarray, slack: np.ndarray,
+                  reject) -> np.ndarray:
+        """The candidates of ``order`` (cost order kept) that pass the checks needing no IK, all
+        candidates at once; the others are counted in ``reject`` by reason.
+
+        Each is a necessary condition of a later exact check, on poses the exact checks reach
+        within IK tolerance, so skipping a candidate here never passes one the exact checks would
+        fail, and what it rejects would fail them (within ``precheck_margin_m``, 3 mm, which
+        covers the IK and line-walk tolerances; a candidate closer than the clearance by less
+        than that is left to the exact check):
+        - sample points of the open gripper (box corners and centres) at the standoff keep the
+          standoff clearance from the hand (a sample too close proves the gripper is);
+        - the sphere model's gripper spheres at the standoff keep it, less the margin;
+        - the open gripper at the grasp pose touches no hand point (`gripper_collision`, exact);
+        - no hand point where the pads close at the grasp pose (`hand_between_fingers`, exact);
+        - the gripper spheres at every sample of the grasp line from the standoff to the grasp
+          (the poses the line walk IKs) keep the line clearance, less the margin: the gripper
+          is what meets the hand on the line (seen: ~90% of line failures on the sim scenes),
+          and walking a line costs ~4 ms where this costs ~0.02 ms a candidate.
+        """
+        p = self.p
+        if self._tree is None or not len(order):
+            return order
+        sl = slack[order]
+        pts = np.einsum("mij,kj->mki", cands.standoff[order, :3, :3], _GRIPPER_SAMPLES) + cands.standoff[order, None, :3, 3]
+        d, _ = self._tree.query(pts.reshape(-1, 3), k=1, distance_upper_bound=p.standoff_clearance_m)
+        far = (d.reshape(len(order), -1) >= (p.standoff_clearance_m - sl)[:, None]).all(axis=1)
+        far &= self.gripper_clearance(cands.standoff[order], upto=p.standoff_clearance_m) >= (
+            p.standoff_clearance_m - sl - p.precheck_margin_m)
+        reject("standoff_clearance", int((~far).sum()))
+        order, sl = order[far], sl[far]
+        if not len(order):
+            return order
+        from common.robot.gripper import gripper_collision, points_in_closing_region
+
+        hit = np.asarray(gripper_collision(cands.grasp[order], self.hand), dtype=bool).reshape(-1)
+        reject("gripper_collision", int(hit.sum()))
+        order, sl = order[~hit], sl[~hit]
+        if not len(order):
+            return order
+        inside = points_in_closing_region(cands.grasp[order], self.hand, margin=p.closing_clearance_m)
+        pinch = np.count_nonzero(np.asarray(inside).reshape(len(order), -1), axis=1) > 2
+        reject("hand_between_fingers", int(pinch.sum()))
+        order, sl = order[~pinch], sl[~pinch]
+        if not len(order):
+            return order
+        # the grasp line's samples up to the grasp pose, as `grasp_line` walks them
+        a = cands.standoff[order, :3, 3]
+        to_grasp = cands.grasp[order, :3, 3] - a
+        d_grasp = np.linalg.norm(to_grasp, axis=1)
+        steps = np.arange(0.0, float(d_grasp.max()) + p.line_step_m, p.line_step_m)
+        dist = np.minimum(steps[None, :], d_grasp[:, None])  # (K, L): past the grasp = the grasp
+        unit = to_grasp / np.maximum(d_grasp, 1e-9)[:, None]
+        poses = np.repeat(cands.standoff[order][:, None], len(steps), axis=1)  # (K, L, 4, 4)
+        poses[..., :3, 3] = a[:, None] + dist[..., None] * unit[:, None]
+        clr = self.gripper_clearance(poses.reshape(-1, 4, 4), upto=p.line_clearance_m).reshape(len(order), -1)
+        clear = clr.min(axis=1) >= p.line_clearance_m - sl - p.precheck_margin_m
+        reject("line_blocked", int((~clear).sum()))
+        return order[clear]
+
     def check(self, cands: Candidates, order: np.ndarray,
               prev_key: tuple[int, bool] | None = None) -> CheckReport:
         rejected: dict[str, int] = {}
@@ -637,50 +749,81 @@ class RobotChecker:
             if n:
                 rejected[reason] = rejected.get(reason, 0) + n
 
+        p = self.p
         keys = [cands.key(i) for i in range(len(cands))]
         order = np.asarray(order, dtype=np.int64)
-        # a cheap necessary test first, so IK is spent only where it can matter: sample points of
-        # the open gripper (box corners and centres) at each standoff must already keep the
-        # clearance from the hand (a sample that is too close proves the gripper is)
-        if self._tree is not None:
-            pts = np.einsum("mij,kj->mki", cands.standoff[order, :3, :3], _GRIPPER_SAMPLES) + cands.standoff[order, None, :3, 3]
-            d, _ = self._tree.query(pts.reshape(-1, 3), k=1, distance_upper_bound=self.p.standoff_clearance_m)
-            far = np.isinf(d).reshape(len(order), -1).all(axis=1)
-            reject("standoff_clearance", int((~far).sum()))
-            order = order[far]
+        # the grasp chosen last tick keeps its place unless it loses more than the hysteresis off
+        # each clearance: hand-point noise alone must not flip it
+        slack = np.zeros(len(cands))
+        if prev_key is not None:
+            slack[(cands.ids == prev_key[0]) & (cands.flipped == prev_key[1])] = p.clearance_hysteresis_m
+        # the cheap tests first (`prefilter`), on blocks of candidates in cost order (32, then 4x
+        # bigger), so IK and the line walks are spent only where they can matter and a scene whose
+        # cheapest candidates pass does not pay for testing all of them
+        def blocks():
+            pos, size = 0, max(32, 2 * p.ik_chunk)
+            while pos < len(order):
+                yield self.prefilter(cands, order[pos:pos + size], slack, reject)
+                pos, size = pos + size, size * 4
 
-        n_ik_ok, checked, rrt_left = 0, 0, self.p.max_rrt_per_tick
+        survivors = blocks()
+        pending, exhausted = np.zeros(0, dtype=np.int64), False
+
+        n_ik_ok, checked, rrt_left = 0, 0, p.max_rrt_per_tick
         # a candidate whose RRT just failed gets only the straight line for a few ticks: the
         # cheapest candidate is checked first every tick, and re-running its failing RRT would
         # spend every tick's budget on it (seen: 13 s of tracking, one RRT failure a tick)
         self._rrt_backoff = {k: n - 1 for k, n in self._rrt_backoff.items() if n > 1}
         # the tick's time budget: past it, no RRT is started and no further candidate is checked
         # (the loop must publish at 15 Hz; the next tick goes on from the cheapest candidates)
-        t_end = time.perf_counter() + self.p.tick_budget_s
+        t_end = time.perf_counter() + p.tick_budget_s
         # IK in batches in cost order, growing 4x each time: the cheapest candidates usually pass,
         # so the first small batch is often all a tick needs; the failures get bigger batches
-        bounds, size = [0], self.p.ik_chunk if self.p.ik_chunk > 0 else max(1, len(order))
-        while bounds[-1] < len(order):
-            bounds.append(min(len(order), bounds[-1] + size))
-            size *= 4
-        for c0, c1 in zip(bounds[:-1], bounds[1:]):
-            part = order[c0:c1]
-            if self.p.ik_mode == "batched":
-                Q, ok = self.ik_batch(cands.standoff[part], [keys[i] for i in part])
+        size = p.ik_chunk if p.ik_chunk > 0 else max(1, len(order))
+        while True:
+            while len(pending) < size and not exhausted:
+                more = next(survivors, None)
+                exhausted = more is None
+                if more is not None:
+                    pending = np.concatenate([pending, more])
+            if not len(pending):
+                break
+            part, pending, size = pending[:size], pending[size:], size * 4
+            if p.ik_mode == "batched":
+                # IK in two rounds: every target of the batch gets ik_first_iters (converging
+                # targets need fewer), and the unconverged get the rest of ik_iters only when the
+                # checks below reach one of them, so one unreachable standoff among the cheapest
+                # does not hold the whole batch for all its iterations
+                first = min(p.ik_first_iters, p.ik_iters)
+                Q, ok = self.ik_batch(cands.standoff[part], [keys[i] for i in part], max_iters=first,
+                                      final=first >= p.ik_iters)
+                resumed = first >= p.ik_iters
                 n_ik_ok += int(ok.sum())
+                # the standoff configurations of the batch in one validity test
+                clear = np.zeros(len(part), dtype=bool)
+                if ok.any():
+                    clear[ok] = self.valid(Q[ok], p.standoff_clearance_m - slack[part[ok]])
             for r, i in enumerate(part):
                 i = int(i)
-                if checked >= self.p.max_checked:
+                if checked >= p.max_checked:
                     reject("check_budget")
                     return CheckReport(None, n_ik_ok, checked, rejected)
                 if checked and time.perf_counter() > t_end:
                     reject("time_budget")
                     return CheckReport(None, n_ik_ok, checked, rejected)
-                if self.p.ik_mode == "batched":
+                if p.ik_mode == "batched":
+                    if not ok[r] and not resumed:
+                        rows = np.flatnonzero(~ok)
+                        Q2, ok2 = self.ik_batch(cands.standoff[part[rows]], [keys[i] for i in part[rows]],
+                                                max_iters=p.ik_iters - first)
+                        Q[rows], ok[rows], resumed = Q2, ok2, True
+                        n_ik_ok += int(ok2.sum())
+                        if ok2.any():
+                            clear[rows[ok2]] = self.valid(Q2[ok2], p.standoff_clearance_m - slack[part[rows[ok2]]])
                     if not ok[r]:
                         reject("no_ik")
                         continue
-                    q_s = Q[r]
+                    q_s, clear_i = Q[r], bool(clear[r])
                 else:
                     q_s = self.ik_one(cands.standoff[i], keys[i])
                     if q_s is None:
@@ -688,31 +831,27 @@ class RobotChecker:
                         continue
                     n_ik_ok += 1
                     self._seeds[keys[i]] = q_s
+                    clear_i = bool(self.valid(q_s[None], p.standoff_clearance_m - slack[i])[0])
                 checked += 1
-                # the grasp chosen last tick keeps its place unless it loses more than the
-                # hysteresis off each clearance: hand-point noise alone must not flip it
-                slack = self.p.clearance_hysteresis_m if keys[i] == prev_key else 0.0
-                if not bool(self.valid(q_s[None], self.p.standoff_clearance_m - slack)[0]):
+                if not clear_i:
                     reject("standoff_clearance")
                     continue
-                if not self.gripper_clear(cands.grasp[i]):
-                    reject("gripper_collision")
-                    continue
-                walked = self.grasp_line(cands.standoff[i], cands.grasp[i], cands.pushed[i], q_s, slack)
+                walked = self.grasp_line(cands.standoff[i], cands.grasp[i], cands.pushed[i], q_s, slack[i])
                 if walked is None:
                     reject("line_blocked")
                     continue
                 line, pushed = walked
-                if self.hand_between_fingers(cands.grasp[i]) or self.hand_between_fingers(pushed):
+                # (at the grasp pose this passed the prefilter; the push may end elsewhere)
+                if self.hand_between_fingers(pushed):
                     reject("hand_between_fingers")
                     continue
                 if time.perf_counter() > t_end:
                     rrt_left = 0
                 backoff = keys[i] in self._rrt_backoff
-                path, kind = self.joint_path(q_s, 0 if backoff else rrt_left, slack)
+                path, kind = self.joint_path(q_s, 0 if backoff else rrt_left, slack[i])
                 if path is None and not backoff and rrt_left > 0:
                     rrt_left -= 1  # an RRT ran and failed
-                    self._rrt_backoff[keys[i]] = self.p.rrt_backoff_ticks + 1  # counted down from the next tick
+                    self._rrt_backoff[keys[i]] = p.rrt_backoff_ticks + 1  # counted down from the next tick
                 if kind == "rrt":
                     rrt_left -= 1
                 if path is None:

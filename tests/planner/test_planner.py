@@ -229,6 +229,34 @@ def test_the_chosen_grasp_survives_a_gap_in_the_grasp_set(planner):
     assert out.selection.grasp_id in keep  # then let go
 
 
+def test_the_prefilter_never_rejects_what_the_exact_checks_pass(shared_checker):
+    """The checks that need no IK (gripper spheres at the standoff and along the grasp line,
+    gripper and closing-region boxes at the grasp) only skip candidates the exact checks fail."""
+    chk = shared_checker
+    q_home = np.asarray(chk.kin.limits.q_home, float)
+    rng = np.random.default_rng(5)
+    base = scene.grasp_poses()
+    poses = np.repeat(base, 12, axis=0)
+    poses[:, :3, 3] += rng.normal(0.0, 0.03, (len(poses), 3))
+    c = make_candidates(poses, np.full(len(poses), 0.9), None, PlannerConfig().weights())
+    # a hand cloud around the grasps, so that some candidates pass and some do not
+    hand = np.concatenate([scene.hand_points(), scene.object_points()[::3] + [0.0, 0.0, -0.04]])
+    chk.update(q_home, hand.astype(np.float32))
+    rej = {}
+    kept = set(chk.prefilter(c, np.arange(len(c)), np.zeros(len(c)), lambda r, n=1: rej.update({r: rej.get(r, 0) + n})).tolist())
+    Q, ok = chk.ik_batch(c.standoff, [c.key(i) for i in range(len(c))])
+    n_pass = 0
+    for i in range(len(c)):
+        if not (ok[i] and chk.valid(Q[i][None], chk.p.standoff_clearance_m)[0] and chk.gripper_clear(c.grasp[i])
+                and not chk.hand_between_fingers(c.grasp[i])):
+            continue
+        if chk.grasp_line(c.standoff[i], c.grasp[i], c.pushed[i], Q[i]) is None:
+            continue
+        n_pass += 1
+        assert i in kept, i
+    assert n_pass and sum(rej.values()), (n_pass, rej)  # both outcomes occur
+
+
 def test_paper_mode_ik_one_at_a_time_finds_the_same_scene_feasible():
     chk = RobotChecker(CheckParams(ik_mode="paper"))
     planner = Planner(PlannerConfig(checks={"ik_mode": "paper"}), checker=chk)
