@@ -96,6 +96,7 @@ class PlannerConfig(ServiceConfig):
     pose_memory: float = Field(0.7, ge=0, lt=1, description="per-grasp-id position smoothing in the base frame (ours; 0 = raw poses)")
     keep_choice_s: float = Field(0.5, ge=0, description="when the previous choice fails its checks, keep approaching it (where it was) for this long after it last passed, rather than switch to another grasp or drop to tracking (ours; 0 = the paper: re-choose every tick); no grasp starts from a held choice")
     keep_missing_s: float = Field(1.0, ge=0, description="keep the chosen grasp as a candidate this long after the grasp set dropped it (where it was last seen)")
+    keep_missing_palm_m: float = Field(0.05, ge=0, description="... and past that while the giver's palm stays within this distance of where it was when the grasp was last seen: the object has not moved (ours; the palm keypoint jitters by up to 3 cm about a still hand; 0 = only keep_missing_s)")
     push_palm_margin_m: float = Field(0.015, ge=0, description="the push stops this short of the object points in front of the palm reaching it (ours: the unseen part of an object end, a stem, is not in the cloud)")
     push_giver_palm_clearance_m: float = Field(0.04, ge=0, description="the push stops before the fingertips come this close to the giver's palm keypoint (ours: the palm under an object is hidden from the camera; 0 = off)")
     track_distance_m: float = Field(0.25, gt=0, description="distance of the clear tracking pose from the object")

@@ -177,7 +177,7 @@ class Planner:
         self.checker.forget()
         self.prev_standoff: np.ndarray | None = None
         self.prev_key: tuple[int, bool] | None = None
-        self._tracks: dict[int, tuple[np.ndarray, float, int]] = {}
+        self._tracks: dict[int, tuple[np.ndarray, float, int, np.ndarray]] = {}  # pose, score, seen, palm then
         self.selection: Selection | None = None
         self.latched: Latched | None = None
         self._last_status: tuple | None = None
@@ -298,25 +298,34 @@ class Planner:
         - Scores are low-passed per id (``score_memory``).
         - The grasping service publishes its best 100 of a larger refined set, so the chosen
           grasp can drop out of one message and come back in the next: it stays a candidate
-          for ``keep_missing_s`` after it was last seen, where it was, re-checked like any other.
+          for ``keep_missing_s`` after it was last seen, where it was, re-checked like any other;
+          and past that for as long as the giver's palm stays within ``keep_missing_palm_m`` of
+          where it was when the grasp was last seen: the hand, and so the object, has not moved
+          (ours: the refinement replaces grasp ids within 0.7 s on the banana held upright, and
+          each loss of the chosen id switched the robot to another grasp, 4-16 cm and 20-120
+          degrees away, while the hand was still; the palm keypoint jitters by up to 3 cm about
+          a still hand, and the task model's stillness test, a 1 s velocity fit, flickers too
+          often to gate this).
         """
         w, cfg = self.weights, self.config
         poses = np.array(grasps.poses, dtype=np.float64)
         raw = np.asarray(grasps.scores, dtype=np.float64)
         ids = np.asarray(grasps.ids, dtype=np.int64)
         scores = raw.copy()
+        palm = np.asarray(clouds.palm.position, dtype=np.float64)
         tracks = {}
         for r, gid in enumerate(ids.tolist()):
             old = self._tracks.get(gid)
             if old is not None:
                 poses[r, :3, 3] = cfg.pose_memory * old[0][:3, 3] + (1.0 - cfg.pose_memory) * poses[r, :3, 3]
                 scores[r] = w.score_memory * old[1] + (1.0 - w.score_memory) * raw[r]
-            tracks[gid] = (poses[r], scores[r], now_ns)
+            tracks[gid] = (poses[r], scores[r], now_ns, palm)
         chosen = None if self.prev_key is None else self.prev_key[0]
         if chosen is not None and chosen not in tracks and chosen in self._tracks:
-            old_pose, old_score, seen_ns = self._tracks[chosen]
-            if now_ns - seen_ns <= cfg.keep_missing_s * 1e9:
-                tracks[chosen] = (old_pose, old_score, seen_ns)
+            old_pose, old_score, seen_ns, seen_palm = self._tracks[chosen]
+            still_there = cfg.keep_missing_palm_m > 0 and float(np.linalg.norm(palm - seen_palm)) <= cfg.keep_missing_palm_m
+            if now_ns - seen_ns <= cfg.keep_missing_s * 1e9 or still_there:
+                tracks[chosen] = (old_pose, old_score, seen_ns, seen_palm)
                 poses = np.concatenate([poses, old_pose[None]])
                 scores = np.concatenate([scores, [old_score]])
                 ids = np.concatenate([ids, [chosen]])

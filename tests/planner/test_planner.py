@@ -226,7 +226,15 @@ def test_the_chosen_grasp_survives_a_gap_in_the_grasp_set(planner):
     out = tick_without(t)
     assert out.selection.grasp_id == chosen  # kept for keep_missing_s
     out = tick_without(t + int(1.5e9))
-    assert out.selection.grasp_id in keep  # then let go
+    assert out.selection.grasp_id == chosen  # and past it: the palm has not moved
+    # the palm 10 cm away from where it was when the grasp was last seen: let go (after the
+    # keep_choice_s hold of the last tick that passed it)
+    t2 = t + int(1.5e9) + int(planner.config.keep_choice_s * 1e9) + 66 * MS
+    gs = m.GraspSet(header=m.Header(stamp_ns=t2), poses=np.ascontiguousarray(poses), scores=np.full(2, 0.8, np.float32),
+                    ids=np.array(keep, dtype=np.int64), widths=np.full(2, 0.05, np.float32))
+    out = planner.tick(t2, gs, scene.clouds(t2, palm=(0.69, 0.10, 0.38)),
+                       scene.robot_state(t2, planner.q_home, planner.kin))
+    assert out.selection.grasp_id in keep
 
 
 def test_the_prefilter_never_rejects_what_the_exact_checks_pass(shared_checker):
