@@ -190,6 +190,12 @@ class Subscription(Generic[M]):
             self._queue.clear()
             return msg
 
+    def forget(self) -> None:
+        """Drop the latest and the queued messages (their producer died: they are stale now)."""
+        with self._lock:
+            self._latest = None
+            self._queue.clear()
+
     def drain(self) -> list[M]:
         """Every queued message in arrival order (queue > 1), emptying the queue."""
         with self._lock:
@@ -256,6 +262,7 @@ class Bus:
         self.subscriptions: list[Subscription] = []
         self.publishers: list[Publisher] = []
         self._tokens: list = []
+        self._health_subs: list = []
 
     @classmethod
     def open(cls, zenoh_config: str | Path | dict | None = None, cell: str = "cell0") -> "Bus":
@@ -307,6 +314,20 @@ class Bus:
         tok = self.session.liveliness().declare_token(self.keys.health(service))
         self._tokens.append(tok)
         return tok
+
+    def watch_health(self, on_change: Callable[[str, bool], None]):
+        """Call on_change(service, alive) on a zenoh thread whenever a health token appears or
+        vanishes. A killed process's token vanishes as soon as its session's link closes (a
+        SIGKILL closes the TCP link at once; a dead machine only when the link's lease runs out,
+        so deadlines stay the backstop)."""
+        prefix = self.keys.health("")
+
+        def cb(sample: zenoh.Sample) -> None:
+            on_change(str(sample.key_expr)[len(prefix):], sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(self.keys.health("*"), cb)
+        self._health_subs.append(sub)
+        return sub
 
     def live_services(self, timeout: float = 1.0) -> list[str]:
         """Names of services whose health token is alive now."""

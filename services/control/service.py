@@ -4,6 +4,10 @@ Subscribes planner/command (m.MotionCommand) and control/estop (m.Estop), drives
 a `RobotBackend` and publishes control/status (m.ControlStatus, 10 Hz: mode, state and why it
 stopped). The only file of services/control that touches the bus.
 
+When the planner's health token vanishes (its process died) the arm brakes at once, as the
+command watchdog would 200 ms later ("planner_lost"; a command from a restarted planner clears
+it like any stop).
+
 Pacing:
 - with the sim (``backend = "sim"``) the loop is paced by robot/state: each new state is one
   control tick (safety checks, RMPflow when due at ``rmp.rate_hz``, one ruckig step) and one
@@ -52,6 +56,8 @@ class ControlService(Service):
         self._last_src: int | None = None
         self._fresh = True
         self._epoch = self.clock.epoch
+        self._planner_lost = threading.Event()  # set on a zenoh thread, handled by the loop
+        self.bus.watch_health(self._on_health)
         self.backend.start(self.controller)
 
     def _new_controller(self) -> Controller:
@@ -78,9 +84,18 @@ class ControlService(Service):
         self.metrics.count("clock_resets")
         log.info("the clock went back (a new sim world): controller restarted")
 
+    def _on_health(self, service: str, alive: bool) -> None:
+        if service == "planner" and not alive:
+            self._planner_lost.set()
+
     # ------------------------------------------------------------------ per tick
     def _inputs(self, now_ns: int) -> None:
         c = self.controller
+        if self._planner_lost.is_set():
+            self._planner_lost.clear()
+            c.safety.trigger("planner_lost", "the planner's process is gone", now_ns)
+            self.metrics.count("planner_lost")
+            log.warning("the planner is gone: braking")
         for e in self.estop_sub.drain():
             log.warning("estop %s: %s", "engaged" if e.engage else "released", e.reason)
             c.on_estop(e, now_ns)

@@ -9,7 +9,10 @@ action, the chosen grasp or the attempt count changes. The work is `services/pla
 
 Safety: clouds and grasps older than 0.3 s, robot state older than 20 ms (on the clock in use:
 run with ``--sim-time`` in simulation) or anything stamped more than 5 ms in the future never
-start or continue an approach; the counts are in metrics/planner (stale_*, future_*).
+start or continue an approach; the counts are in metrics/planner (stale_*, future_*). When the
+health token of perception or grasping vanishes (the process died), the last clouds or grasps
+are forgotten at once instead of aging out: a killed producer stops the approach within a tick,
+not a 0.3 s deadline later (counted as producer_lost_*).
 
     handover-planner --sim-time --set checks.ik_mode=paper --set selection.w_home=3
 """
@@ -40,7 +43,16 @@ class PlannerService(Service):
         self.pub_command = self.bus.publisher("planner/command", m.MotionCommand)
         self.pub_status = self.bus.publisher("planner/status", m.TaskStatus)
         self._last_action = None
+        self._inputs_of = {"perception": self.clouds, "grasping": self.grasps}
+        self.bus.watch_health(self._on_health)
         log.info("planner: ik_mode=%s rate=%.1f Hz", self.config.checks.ik_mode, self.config.rate_hz)
+
+    def _on_health(self, service: str, alive: bool) -> None:
+        sub = self._inputs_of.get(service)
+        if sub is not None and not alive:
+            sub.forget()
+            self.metrics.count(f"producer_lost_{service}")
+            log.warning("%s is gone: its last %s are stale now", service, sub.suffix)
 
     def on_clock_reset(self) -> None:
         self.planner.reset()  # a new world: the task, the choice and the latched grasp are gone

@@ -120,3 +120,40 @@ def test_estop_cli_sends_an_estop(bus, zenoh_config_file, cell):
     assert cli.main(["estop", "--release", "--cell", cell, "--zenoh-config", str(zenoh_config_file)]) == 0
     got = wait_for(lambda: sub.drain(), 3)
     assert got and not got[0].engage
+
+
+FAKE_PLANNER = """
+import sys, time
+from common.bus import Bus
+bus = Bus.open(sys.argv[1], sys.argv[2])
+bus.declare_health("planner")
+while True:
+    time.sleep(1)
+"""
+
+
+def test_a_dead_planner_brakes_the_arm_before_the_command_watchdog(bus, driver, zenoh_config_file, cell, start_service):
+    """With a 30 s command watchdog only the planner's vanished health token can stop the arm."""
+    import subprocess
+    import sys
+
+    statuses = bus.subscribe("control/status", m.ControlStatus, queue=64)
+    cmd_pub = bus.publisher("planner/command", m.MotionCommand)
+    planner = subprocess.Popen([sys.executable, "-c", FAKE_PLANNER, str(zenoh_config_file), cell])
+    try:
+        assert wait_for(lambda: "planner" in bus.live_services(), 15)
+        proc = start_service("services.control.service", "--set", "safety.command_timeout_s=30")
+        assert wait_for(lambda: statuses.latest() is not None, 30), proc.log()
+        T = driver.kin.fk(PANDA.q_home, "hand")
+        T[:3, 3] += [0.15, 0.25, -0.15]
+        now = time.time_ns()
+        cmd_pub.put(m.MotionCommand(header=m.Header(stamp_ns=now), mode="track_pose", target=matrix_to_pose(T),
+                                    deadline_ns=now + 200_000_000))
+        assert wait_for(lambda: any(s.state == "moving" for s in statuses.drain()), 15), proc.log()
+        planner.kill()
+        planner.wait()
+        assert wait_for(lambda: (s := statuses.latest()) and s.state == "stopped" and "planner" in s.reason, 15), \
+            proc.log()
+    finally:
+        planner.kill()
+        planner.wait()

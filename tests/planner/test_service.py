@@ -18,6 +18,8 @@ class Feeder:
     """Publishes fresh robot state (200 Hz) and clouds + grasps (15 Hz) until stopped."""
 
     def __init__(self, bus, future_ns: int = 0):
+        self.vision = threading.Event()  # cleared: state only, no more clouds and grasps
+        self.vision.set()
         self.kin = PandaKinematics()
         self.q = np.asarray(self.kin.limits.q_home, float)
         self.pub_state = bus.publisher("robot/state", m.RobotState)
@@ -32,7 +34,7 @@ class Feeder:
         while not self.stop.is_set():
             now = time.time_ns()
             self.pub_state.put(scene.robot_state(now, self.q, self.kin))
-            if k % 13 == 0:
+            if k % 13 == 0 and self.vision.is_set():
                 self.pub_clouds.put(scene.clouds(now + self.future_ns))
                 self.pub_grasps.put(scene.grasp_set(now + self.future_ns))
             k += 1
@@ -79,3 +81,43 @@ def test_service_refuses_future_stamped_inputs(bus, start_service):
                        timeout=5)
         assert met is not None, proc.log()
         assert met.future_stamp_max_ms >= 150
+
+
+PRODUCERS = """
+import sys, time
+from common.bus import Bus
+bus = Bus.open(sys.argv[1], sys.argv[2])
+bus.declare_health("perception")
+bus.declare_health("grasping")
+while True:
+    time.sleep(1)
+"""
+
+
+def test_a_dead_producer_stops_the_approach_before_its_inputs_age_out(bus, zenoh_config_file, cell, start_service):
+    """Clouds and grasps from a process that died are stale at once: with a 30 s vision deadline,
+    only the vanished health token of "perception" / "grasping" can stop this approach."""
+    import subprocess
+    import sys
+
+    commands = bus.subscribe("planner/command", m.MotionCommand, queue=500)
+    producers = subprocess.Popen([sys.executable, "-c", PRODUCERS, str(zenoh_config_file), cell])
+    try:
+        assert wait_for(lambda: {"perception", "grasping"} <= set(bus.live_services()), 15)
+        proc = start_service("services.planner.service", "--set", "rate_hz=15", "--set", "vision_deadline_s=30")
+        with Feeder(bus) as feed:
+            assert wait_for(lambda: [c for c in commands.drain() if c.mode == "track_pose"] or None, timeout=40), proc.log()
+            feed.vision.clear()  # the producers fall silent...
+            time.sleep(1.0)
+            commands.drain()
+            time.sleep(0.5)
+            assert all(c.mode == "track_pose" for c in commands.drain())  # ...and their last inputs still count
+            producers.kill()  # ...until they are seen to die
+            producers.wait()
+            stopped = wait_for(lambda: [c for c in commands.drain() if c.mode != "track_pose"] or None, timeout=10)
+            assert stopped, proc.log()
+            assert stopped[-1].mode in ("hold", "idle"), stopped[-1].mode
+            assert "gone" in proc.log()
+    finally:
+        producers.kill()
+        producers.wait()
