@@ -54,6 +54,7 @@ class ControlService(Service):
         self._last_reject_log = 0.0
         self._prev_stamp: int | None = None
         self._last_src: int | None = None
+        self._last_step_ns: int | None = None  # clock time of the last step sent
         self._fresh = True
         self._epoch = self.clock.epoch
         self._planner_lost = threading.Event()  # set on a zenoh thread, handled by the loop
@@ -80,6 +81,7 @@ class ControlService(Service):
         self.controller = self._new_controller()
         self._prev_stamp = None
         self._last_src = None
+        self._last_step_ns = None
         self._next_status_ns = 0
         self.metrics.count("clock_resets")
         log.info("the clock went back (a new sim world): controller restarted")
@@ -140,15 +142,20 @@ class ControlService(Service):
             self._prev_stamp = st.header.stamp_ns
             self._last_src = st.header.stamp_ns
         else:
-            dt = nominal
+            # No state: step by the time that passed on the clock in use, not by the nominal
+            # period. With --sim-time a sim running slower than real time (or stalled) would
+            # otherwise see the trajectory run ahead of its arm: seen, 7 wall-clock ticks while
+            # the sim advanced 8 ms, then a 1.9 rad/s jump of the arm catching up.
+            dt = 0.0 if self._last_step_ns is None else min(max((now - self._last_step_ns) * 1e-9, 0.0), 3 * nominal)
         self._inputs(now)
         if not c.interp.initialised:
             self._outputs(now)
             return st is not None
         c.update(now)
-        if st is not None or not c.interp.at_rest():
+        if (st is not None or not c.interp.at_rest()) and (st is not None or dt >= 0.5 * nominal):
             sp = c.step(dt)
             self.backend.send(sp, self._last_src)
+            self._last_step_ns = now
         self._outputs(now)
         self.metrics.latency_ms((time.perf_counter() - t0) * 1e3)
         return st is not None
