@@ -365,6 +365,10 @@ class Memory:
     hand_present: bool = False  # as last judged on fresh vision
     drop_arrived_ns: int | None = None
     delivered: bool = False
+    # Once back at the retreat pose with the object, it stays "retreated" while the object is
+    # held: the drop carries it away from there, and a live test flipped Drop back to Retreat
+    # every few ticks (seen: 25 s of drop/retreat chatter, then the timeout, object in hand).
+    retreated_holding: bool = False
     action: str | None = None
 
 
@@ -437,6 +441,8 @@ class TaskModel:
             and obs.standoff_rot_err_rad is not None and obs.standoff_rot_err_rad <= p.at_standoff_rot_rad
         )
         retreated = obs.retreat_err_m is not None and obs.retreat_err_m <= p.retreat_tol_m
+        mem.retreated_holding = holding and (retreated or mem.retreated_holding)
+        retreated = retreated or mem.retreated_holding
         at_drop = obs.drop_err_m is not None and obs.drop_err_m <= p.drop_tol_m
         at_home = obs.home_err_rad is not None and obs.home_err_rad <= p.home_tol_rad
 

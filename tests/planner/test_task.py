@@ -153,6 +153,9 @@ def test_successful_grasp_retreats_drops_releases_and_ends():
     assert d.action == "grasp"  # control is still pulling back
     d = s.tick(retreat_err_m=0.01, hand_visible=False)
     assert d.action == "drop" and d.intent.gripper == "keep"
+    # carrying it away from the retreat pose does not send it back there (no drop/retreat chatter)
+    for err in (0.05, 0.2, 0.4):
+        assert s.tick(retreat_err_m=err).action == "drop"
     assert s.tick(drop_err_m=0.01).action == "drop"
     d = s.run_until("release")
     assert d.intent.gripper == "open"
