@@ -74,6 +74,29 @@ def _push_to(grasp: np.ndarray, pushed: np.ndarray, d: float) -> np.ndarray:
     return out
 
 
+def forearm_points(palm: np.ndarray, from_m: float, to_m: float, radius_m: float, step_m: float = 0.02,
+                   per_ring: int = 8) -> np.ndarray:
+    """(N, 3) float32 points on a cylinder standing in for the giver's forearm, from the palm pose.
+
+    The camera crop (20 cm around the palm) leaves out most of the forearm, and a sleeve is no
+    hand to the segmentation, yet the arm is what the robot passes over and beside (seen: the
+    robot's palm brushing a sleeve while it tracked the object). The palm frame's x runs from the
+    wrist to the hand tip (perception's `palm_frame`), so the forearm lies along -x, from
+    ``from_m`` to ``to_m`` behind the palm keypoint. Rings of ``per_ring`` points every
+    ``step_m`` on the surface of radius ``radius_m``: the checks keep their clearances from it.
+    """
+    axis = -np.asarray(palm[:3, 0], float)
+    axis /= max(float(np.linalg.norm(axis)), 1e-12)
+    u = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    d = np.arange(from_m, to_m + 1e-9, step_m)
+    a = np.linspace(0.0, 2 * np.pi, per_ring, endpoint=False)
+    ring = radius_m * (np.cos(a)[:, None] * u + np.sin(a)[:, None] * v)  # (R, 3)
+    pts = palm[:3, 3] + d[:, None, None] * axis + ring[None]  # (D, R, 3)
+    return pts.reshape(-1, 3).astype(np.float32)
+
+
 def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray, margin_m: float) -> np.ndarray:
     """The pushed grasp pose, pulled back so the gripper's palm stops ``margin_m`` short of the object.
 
@@ -219,7 +242,10 @@ class Planner:
         vision_fresh = fresh["clouds"] and fresh["grasps"]
         hand = np.zeros((0, 3), np.float32) if clouds is None else np.asarray(clouds.hand_points)
         hand_visible = clouds is not None and len(hand) >= cfg.min_hand_points
-        obstacles = subsample(hand, cfg.max_obstacle_points).astype(np.float32, copy=False)
+        arm = np.zeros((0, 3), np.float32)
+        if hand_visible and cfg.forearm_radius_m > 0:
+            arm = forearm_points(pose_to_matrix(clouds.palm), cfg.forearm_from_m, cfg.forearm_to_m, cfg.forearm_radius_m)
+        obstacles = np.concatenate([subsample(hand, cfg.max_obstacle_points).astype(np.float32, copy=False), arm])
 
         q = None if state is None else np.asarray(state.q, dtype=np.float64)
         T_hand = None if q is None else self.kin.fk(q, "hand")
@@ -228,7 +254,7 @@ class Planner:
         # grasp selection: only on fresh inputs, and not while a grasp is being executed
         sel: Selection | None = None
         if fresh["robot"] and vision_fresh and hand_visible and not busy and len(grasps.poses):
-            self.checker.update(q, subsample(hand, cfg.max_check_points))
+            self.checker.update(q, np.concatenate([subsample(hand, cfg.max_check_points), arm]))
             poses, scores, ids = self._smoothed_set(now_ns, grasps, clouds)
             sel = select_grasp(poses, scores, self.prev_standoff, self.home_hand, self.weights, ids=ids,
                                prev_key=self.prev_key, checker=self.checker)
@@ -378,7 +404,7 @@ class Planner:
         elif intent.target == "retreat" and self.latched is not None:
             target, grasp_id = self.latched.standoff, self.latched.grasp_id
         elif intent.target == "clear" and clouds is not None:
-            target = clear_pose(np.asarray(clouds.object_points), np.asarray(clouds.hand_points),
+            target = clear_pose(np.asarray(clouds.object_points), np.concatenate([np.asarray(clouds.hand_points), obstacles]),
                                 toward=np.array([0.0, 0.0, 0.0]), distance_m=cfg.track_distance_m,
                                 clearance_m=cfg.checks.standoff_clearance_m + 0.05)
         elif intent.target == "drop" and cfg.drop_position is not None and T_hand is not None:

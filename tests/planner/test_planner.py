@@ -361,3 +361,21 @@ def test_push_stops_short_of_the_givers_palm():
     # already nearer than the clearance at the grasp: no push at all
     out = limit_push_at_palm(grasp, pushed, np.array([0.0, 0.0, tip_z + 0.03]), 0.04)
     np.testing.assert_allclose(out[:3, 3], [0.0, 0.0, 0.0])
+
+
+def test_the_forearm_behind_the_palm_is_an_obstacle(planner):
+    """The camera's crop leaves the forearm out: the planner adds it behind the palm (along the
+    palm frame's -x) to the points its checks and control's collision policy keep clear of."""
+    from common.geometry import make_transform
+    from services.planner.planner import forearm_points
+
+    palm = make_transform(np.diag([-1.0, -1.0, 1.0]), [0.69, 0.0, 0.38])  # the giver at +x
+    pts = forearm_points(palm, 0.06, 0.34, 0.04)
+    axis_d = pts[:, 0] - 0.69
+    assert np.all((axis_d > 0.06 - 0.041) & (axis_d < 0.34 + 0.041))  # behind the palm, away from the robot
+    radial = np.linalg.norm(pts[:, 1:] - [0.0, 0.38], axis=1)
+    assert np.allclose(radial, 0.04, atol=1e-5)
+    out, _ = run(planner, 1)
+    assert out.command.obstacles is not None
+    obs = np.asarray(out.command.obstacles)
+    assert (obs[:, 0] > 0.74).sum() >= len(pts)  # the forearm went to control with the hand points
