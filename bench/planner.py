@@ -161,7 +161,7 @@ class Scene:
         c = self.center + tremor
         obj = (self.obj_local @ self.R_obj.T) @ self.turn.T + c + rng.normal(0, 0.002, (len(self.obj_local), 3))
         hand = self.hand_local @ self.turn.T + c + rng.normal(0, 0.002, (len(self.hand_local), 3))
-        # the giver stands at +x: the palm frame's x (wrist to fingertips) points at the robot
+        # the giver stands at +x: the palm frame's x (wrist to palm) points at the robot
         palm_T = make_transform(self.turn @ rot_axis("z", np.pi), hand.mean(axis=0))
         return m.HandObjectClouds(
             header=m.Header(stamp_ns=stamp_ns), hand_points=hand.astype(np.float32),

@@ -247,15 +247,26 @@ def points_to_mask(pixels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 def palm_frame(keypoints: dict[str, np.ndarray], palm: np.ndarray) -> np.ndarray:
     """A 4x4 palm pose from hand keypoints (camera frame): origin at the palm.
 
-    x points from the wrist to the hand tip (along the fingers), z is the palm normal (x crossed
-    with the wrist-to-thumb direction), y completes the frame. Missing or degenerate keypoints
-    give the identity rotation.
+    x points from the wrist to the palm keypoint (the hand's long axis, the forearm's line: the
+    forearm lies along -x), z is the palm normal (x crossed with the wrist-to-thumb direction),
+    y completes the frame. Not wrist to hand tip: fingers curled round an object point their tips
+    anywhere (45 degrees off the forearm in the sim's rotated grips). Missing or degenerate
+    keypoints give the identity rotation.
     """
     T = np.eye(4)
     T[:3, 3] = palm
-    w, tip, th = keypoints.get("wrist"), keypoints.get("hand_tip"), keypoints.get("thumb")
-    if w is None or tip is None or th is None:
+    w, th = keypoints.get("wrist"), keypoints.get("thumb")
+    if w is None or th is None:
         return T
+    x = np.asarray(palm, float) - np.asarray(w, float)
+    s = np.asarray(th, float) - np.asarray(w, float)
+    z = np.cross(x, s)
+    if np.linalg.norm(x) < 1e-6 or np.linalg.norm(z) < 1e-9:
+        return T
+    x /= np.linalg.norm(x)
+    z /= np.linalg.norm(z)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    return T
     x = np.asarray(tip, float) - np.asarray(w, float)
     s = np.asarray(th, float) - np.asarray(w, float)
     z = np.cross(x, s)

@@ -81,7 +81,7 @@ def forearm_points(palm: np.ndarray, from_m: float, to_m: float, radius_m: float
     The camera crop (20 cm around the palm) leaves out most of the forearm, and a sleeve is no
     hand to the segmentation, yet the arm is what the robot passes over and beside (seen: the
     robot's palm brushing a sleeve while it tracked the object). The palm frame's x runs from the
-    wrist to the hand tip (perception's `palm_frame`), so the forearm lies along -x, from
+    wrist to the palm keypoint (perception's `palm_frame`), so the forearm lies along -x, from
     ``from_m`` to ``to_m`` behind the palm keypoint. Rings of ``per_ring`` points every
     ``step_m`` on the surface of radius ``radius_m``: the checks keep their clearances from it.
     """

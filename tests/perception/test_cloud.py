@@ -131,3 +131,16 @@ def test_codec_rejects_zero_intrinsics_and_nan_pose():
     with pytest.raises(DecodeError):
         codec.decode(codec.encode(bad), m.RgbdFrame)
     assert codec.decode(raw, m.RgbdFrame).depth.shape == (36, 64)
+
+
+def test_palm_frame_x_follows_the_forearm_line_whatever_the_fingers_do():
+    from services.perception.cloud import palm_frame
+
+    wrist, palm = np.array([0.0, 0.0, 1.0]), np.array([0.06, 0.0, 1.0])
+    kp = {"wrist": wrist, "palm": palm, "thumb": np.array([0.05, 0.04, 1.0]),
+          "hand_tip": np.array([0.07, 0.05, 0.95])}  # fingers curled round an object
+    T = palm_frame(kp, palm)
+    assert np.allclose(T[:3, 0], [1.0, 0.0, 0.0])  # wrist -> palm, not wrist -> tip
+    assert np.allclose(T[:3, 3], palm)
+    assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9) and np.linalg.det(T[:3, :3]) > 0
+    assert np.allclose(palm_frame({"palm": palm}, palm)[:3, :3], np.eye(3))  # no wrist: identity

@@ -38,7 +38,7 @@ def clouds(stamp_ns: int, palm=(0.69, 0.0, 0.38), hand=None) -> m.HandObjectClou
         header=m.Header(stamp_ns=stamp_ns),
         hand_points=hand_points() if hand is None else hand,
         object_points=object_points(),
-        # the giver faces the robot from +x: wrist-to-fingertips (the palm frame's x) points at the robot
+        # the giver faces the robot from +x: wrist-to-palm (the palm frame's x) points at the robot
         palm=m.Pose(position=tuple(palm), quaternion=(0.0, 0.0, 0.0, 1.0)),
     )
 
