@@ -36,6 +36,10 @@ class CropConfig(BaseModel):
         description="read the ROI every k-th pixel so that neither side exceeds this many (bounds the cost at 720p and above)",
     )
     palm_min_confidence: float = Field(default=0.3, ge=0.0, le=1.0)
+    fingertip_radius_m: float = Field(
+        default=0.015, ge=0.0,
+        description="the tracked thumb and hand tips join the hand cloud as spheres of points of this radius: a "
+                    "fingertip behind the object is unseen by the camera, yet the fingers close on it (0 = off)")
     min_z_base_m: float | None = Field(
         default=0.02,
         description="drop points below this height in base: the table the robot stands on (base z = 0 at its top); None keeps all",

@@ -114,6 +114,16 @@ def check_frame(frame: m.RgbdFrame) -> str | None:
     return None
 
 
+def sphere_points(centres: np.ndarray, radius: float, n: int = 24) -> np.ndarray:
+    """(len(centres) * (n + 1), 3) points: each centre and n points spread on its sphere."""
+    k = np.arange(n) + 0.5
+    phi = np.arccos(1.0 - 2.0 * k / n)
+    theta = np.pi * (1.0 + 5.0 ** 0.5) * k
+    shell = radius * np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+    ball = np.concatenate([np.zeros((1, 3)), shell])
+    return (np.asarray(centres, float)[:, None, :] + ball[None]).reshape(-1, 3)
+
+
 def body_keypoints(body: m.BodyFrame, min_conf: float) -> dict[str, np.ndarray] | None:
     """Keypoints (camera frame) confident enough to use; None when the palm is not among them."""
     if not body.tracked:
@@ -184,6 +194,14 @@ class Extractor:
             n_robot = int((robot & keep).sum())
             keep &= ~robot
         hand = voxel_downsample(pts[is_hand & keep], c.voxel_m)
+        tips = [kp[k] for k in ("thumb", "hand_tip") if k in kp]
+        if c.fingertip_radius_m > 0 and tips:
+            # a fingertip wrapped round the far side of the object is hidden from the camera
+            # (seen: the pads closing on the giver's thumb); the tracker still sees it
+            tip_pts = transform_points(T_base_cam, sphere_points(np.asarray(tips), c.fingertip_radius_m))
+            if c.min_z_base_m is not None:
+                tip_pts = tip_pts[tip_pts[:, 2] >= c.min_z_base_m]
+            hand = np.concatenate([hand, tip_pts.astype(hand.dtype, copy=False)])
         obj = voxel_downsample(pts[~is_hand & keep], c.voxel_m)
         palm_base = T_base_cam @ palm_frame(kp, kp["palm"])
         timings["clouds"] = (time.perf_counter() - t2) * 1e3

@@ -37,7 +37,7 @@ def _truth_points(frame, lab, palm, radius=0.2):
 def test_ideal_mask_gives_the_true_hand_and_object_points_in_base():
     scene = syn.hand_scene()
     frame, body, lab = syn.frame_messages(scene, T_base_cam=T_BASE_CAM)
-    ex = Extractor(TruthSegmenter(lab), CropConfig(voxel_m=0.0, flying_filter=False))
+    ex = Extractor(TruthSegmenter(lab), CropConfig(voxel_m=0.0, flying_filter=False, fingertip_radius_m=0.0))
     res = ex.process(frame, body)
     assert res.reason is None
     truth = _truth_points(frame, lab, scene.keypoints["palm"])
@@ -45,6 +45,23 @@ def test_ideal_mask_gives_the_true_hand_and_object_points_in_base():
     assert np.allclose(np.sort(res.object_points[:, 0]), np.sort(truth[2][:, 0]), atol=1e-4)
     assert np.allclose(res.palm_base[:3, 3], transform_points(T_BASE_CAM, scene.keypoints["palm"][None])[0], atol=1e-6)
     assert np.allclose(res.palm_base[:3, :3] @ res.palm_base[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_tracked_fingertips_join_the_hand_cloud():
+    """A thumb behind the object is unseen by the camera; its tracked tip becomes hand points."""
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene, T_base_cam=T_BASE_CAM)
+    seen = Extractor(TruthSegmenter(lab), CropConfig(voxel_m=0.0, flying_filter=False, fingertip_radius_m=0.0))
+    with_tips = Extractor(TruthSegmenter(lab), CropConfig(voxel_m=0.0, flying_filter=False, fingertip_radius_m=0.015))
+    a, b = seen.process(frame, body), with_tips.process(frame, body)
+    tips = [k for k in ("thumb", "hand_tip") if k in scene.keypoints]
+    assert tips
+    extra = b.hand_points[len(a.hand_points):]
+    assert len(extra) == 25 * len(tips) and len(b.object_points) == len(a.object_points)
+    for k in tips:
+        c = transform_points(T_BASE_CAM, scene.keypoints[k][None])[0]
+        d = np.linalg.norm(extra - c, axis=1)
+        assert (d < 0.0151).sum() >= 25  # the tip and a 1.5 cm shell round it
 
 
 def test_robot_points_are_removed_with_the_robot_model():
