@@ -40,7 +40,7 @@ class GraspingConfig(ServiceConfig):
         default=4.0, gt=0,
         description="1 = paper eq. 1 exactly; > 1 accepts worse perturbations with (f'/f)^power (tempered MH): "
                     "a still object then gives a still best grasp (bench/grasping.py jitter)")
-    keep_best_margin: float = Field(default=0.4, ge=0, le=1,
+    keep_best_margin: float = Field(default=0.5, ge=0, le=1,
                                     description="last frame's best stays first while within this fraction of the top")
     hand_margin: float = Field(default=0.01, ge=0, description="clearance (m) of the gripper from hand points")
     camera_position: tuple[float, float, float] | None = Field(
