@@ -267,12 +267,3 @@ def palm_frame(keypoints: dict[str, np.ndarray], palm: np.ndarray) -> np.ndarray
     z /= np.linalg.norm(z)
     T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
     return T
-    x = np.asarray(tip, float) - np.asarray(w, float)
-    s = np.asarray(th, float) - np.asarray(w, float)
-    z = np.cross(x, s)
-    if np.linalg.norm(x) < 1e-6 or np.linalg.norm(z) < 1e-9:
-        return T
-    x /= np.linalg.norm(x)
-    z /= np.linalg.norm(z)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    return T
