@@ -152,7 +152,7 @@ class ControlService(Service):
             self._outputs(now)
             return st is not None
         c.update(now)
-        if (st is not None or not c.interp.at_rest()) and (st is not None or dt >= 0.5 * nominal):
+        if st is not None or (not c.interp.at_rest() and dt >= 0.5 * nominal):
             sp = c.step(dt)
             self.backend.send(sp, self._last_src)
             self._last_step_ns = now
