@@ -18,8 +18,8 @@ Method (numpy + scipy's KD-tree; no training):
   finger would sit inside the object, where no point (seen or mirrored) can tell (on the bench
   they took the cereal box and the plastic container from 0.5 to 0.0);
 - for each antipodal or tangent contact, grasp frames with y = a (Franka's closing axis) and
-  several approach directions z around a, the first one as close as possible to the preferred approach: from
-  the robot's side and not from behind the human hand;
+  several approach directions z around a, the first one as close as possible to the preferred
+  approach: from the robot's side and not from behind the human hand;
 - a grasp is rejected when the open gripper (fingers at the maximum opening, the palm) or the
   approach corridor behind it meets object points, or comes within `hand_margin` of a hand
   point; it is scored in (0, 1] from antipodality of the contacts, the number of points in the
