@@ -284,7 +284,7 @@ class Planner:
                                             cfg.push_giver_palm_clearance_m)
             self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, pushed, sel.standoff)
 
-        command = self._command(now_ns, decision, sel, clouds, obstacles, T_hand)
+        command = self._command(now_ns, decision, sel, clouds, obstacles, np.concatenate([hand, arm]), T_hand)
         status = self._status(now_ns, decision, sel)
         return TickResult(command, status, decision, sel, fresh)
 
@@ -384,7 +384,8 @@ class Planner:
             grasped=False if state is None else bool(state.grasped),
         )
 
-    def _command(self, now_ns, decision: Decision, sel, clouds, obstacles, T_hand) -> m.MotionCommand:
+    def _command(self, now_ns, decision: Decision, sel, clouds, obstacles, keep_clear, T_hand) -> m.MotionCommand:
+        """keep_clear: every hand point and the forearm (the clear pose keeps away from them)."""
         cfg, intent = self.config, decision.intent
         mode, target, retreat, path, grasp_id = intent.mode, None, None, None, None
         if intent.target == "standoff" and sel is not None and sel.found:
@@ -404,7 +405,7 @@ class Planner:
         elif intent.target == "retreat" and self.latched is not None:
             target, grasp_id = self.latched.standoff, self.latched.grasp_id
         elif intent.target == "clear" and clouds is not None:
-            target = clear_pose(np.asarray(clouds.object_points), np.concatenate([np.asarray(clouds.hand_points), obstacles]),
+            target = clear_pose(np.asarray(clouds.object_points), keep_clear,
                                 toward=np.array([0.0, 0.0, 0.0]), distance_m=cfg.track_distance_m,
                                 clearance_m=cfg.checks.standoff_clearance_m + 0.05)
         elif intent.target == "drop" and cfg.drop_position is not None and T_hand is not None:
