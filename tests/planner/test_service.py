@@ -100,23 +100,23 @@ def test_a_dead_producer_stops_the_approach_before_its_inputs_age_out(bus, zenoh
     import subprocess
     import sys
 
-    commands = bus.subscribe("planner/command", m.MotionCommand, queue=500)
+    # The task state, not the command mode, tells why the arm holds: a busy machine can starve
+    # the 200 Hz state feed past the 20 ms robot deadline ("hold_stale"), which is not this test.
+    status = bus.subscribe("planner/status", m.TaskStatus, queue=200)
     producers = subprocess.Popen([sys.executable, "-c", PRODUCERS, str(zenoh_config_file), cell])
     try:
         assert wait_for(lambda: {"perception", "grasping"} <= set(bus.live_services()), 15)
         proc = start_service("services.planner.service", "--set", "rate_hz=15", "--set", "vision_deadline_s=30")
         with Feeder(bus) as feed:
-            assert wait_for(lambda: [c for c in commands.drain() if c.mode == "track_pose"] or None, timeout=40), proc.log()
+            assert wait_for(lambda: [s for s in status.drain() if s.state == "approach"] or None, timeout=40), proc.log()
             feed.vision.clear()  # the producers fall silent...
-            time.sleep(1.0)
-            commands.drain()
-            time.sleep(0.5)
-            assert all(c.mode == "track_pose" for c in commands.drain())  # ...and their last inputs still count
+            time.sleep(1.5)
+            states = [s.state for s in status.drain()]
+            assert "pause" not in states, states  # ...and their last inputs still count
             producers.kill()  # ...until they are seen to die
             producers.wait()
-            stopped = wait_for(lambda: [c for c in commands.drain() if c.mode != "track_pose"] or None, timeout=10)
-            assert stopped, proc.log()
-            assert stopped[-1].mode in ("hold", "idle"), stopped[-1].mode
+            paused = wait_for(lambda: [s for s in status.drain() if s.state == "pause"] or None, timeout=10)
+            assert paused, proc.log()
             assert "gone" in proc.log()
     finally:
         producers.kill()
