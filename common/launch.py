@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -48,6 +49,39 @@ PROFILES: dict[str, list[str]] = {
     "planning": ["planner"],
     "realtime": ["control"],
 }
+
+
+class LiveLine:
+    """One status line that rewrites itself on a terminal; into a file or a pipe (CI, `> log`)
+    it writes a plain line only when its text changes, so logs stay readable."""
+
+    def __init__(self, stream=None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last_key: str | None = None
+        self.open = False  # a tty line is drawn and not yet ended
+
+    def show(self, text: str, key: str | None = None) -> None:
+        """Draw `text`; off a terminal, only when `key` (default: the text) differs from the last."""
+        if self.tty:
+            print(f"\r\033[K{text}", end="", file=self.stream, flush=True)
+            self.open = True
+            return
+        key = text if key is None else key
+        if key != self._last_key:
+            print(text, file=self.stream, flush=True)
+            self._last_key = key
+
+    def say(self, text: str) -> None:
+        """A line of its own, ending any drawn live line first."""
+        print(f"\r\033[K{text}" if self.tty else text, file=self.stream, flush=True)
+        self.open = False
+
+    def end(self) -> None:
+        if self.tty and self.open:
+            print("", file=self.stream, flush=True)
+        self.open = False
+        self._last_key = None
 
 
 @dataclass
@@ -90,6 +124,7 @@ class Supervisor:
         self.log_dir = log_dir
         self.zenoh_config = zenoh_config
         self.quiet = quiet
+        self.line = LiveLine()
         self.procs: dict[str, Managed] = {}
         self.metrics: dict[str, m.ServiceMetrics] = {}
         self.events: list[str] = []
@@ -125,7 +160,7 @@ class Supervisor:
     def say(self, text: str) -> None:
         self.events.append(text)
         if not self.quiet:
-            print(f"\r\033[K[handover] {text}", file=sys.stderr, flush=True)
+            self.line.say(f"[handover] {text}")
 
     def wait_healthy(self, names: list[str], timeout: float = 60.0) -> list[str]:
         """Wait for every health token; returns the names still missing at the timeout."""
@@ -214,7 +249,9 @@ def up_main(argv: list[str] | None = None) -> int:
             t0 = time.monotonic()
             while not stop.wait(1.0):
                 sup.watch_once()
-                print(f"\r\033[K{sup.rates_line()}", end="", file=sys.stderr, flush=True)
+                rates = sup.rates_line()
+                # off a terminal, a line when the set of live services changes, not each second
+                sup.line.show(rates, key=re.sub(r"\d+Hz", "up", rates))
                 if args.duration and time.monotonic() - t0 > args.duration:
                     break
         finally:
@@ -312,6 +349,7 @@ class Stack:
 
     def episode(self, scenario: str, seed: int, obj: str | None, timeout_s: float) -> DemoResult:
         self.episodes.drain()
+        self.status.forget()  # the last episode's task state is not this one's
         # the sim waits for its links to the pipeline before the episode starts (SimConfig.wait_for)
         wait = ["--set", "wait_for=" + json.dumps(list(self.PIPELINE))]
         sim_cmd = service_command("sim", True, ["--scenario", scenario, "--seed", str(seed), "--episodes", "1"]
@@ -343,11 +381,12 @@ class Stack:
                     line = (f"{scenario} seed {seed}: t={ck.header.stamp_ns * 1e-9 if ck else 0:5.1f}s "
                             f"rtf={ck.rtf if ck else 0:.2f} task={st.state if st else '-':<10} "
                             f"attempts={st.attempts if st else 0} {st.reason if st else ''}")
-                    print(f"\r\033[K{line[:150]}", end="", file=sys.stderr, flush=True)
+                    # off a terminal: one line per task state, not five a second
+                    self.sup.line.show(line[:150], key=f"{scenario}/{seed}/{st.state if st else '-'}")
                 time.sleep(0.2)
         finally:
             if not self.quiet:
-                print("", file=sys.stderr)
+                self.sup.line.end()
             sim.stop()
         ck = self.clock.latest()
         rtf = ck.rtf if ck else 0.0

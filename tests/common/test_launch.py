@@ -34,3 +34,18 @@ def test_supervisor_waits_for_health_and_restarts_a_killed_service(bus, zenoh_co
     finally:
         sup.close()
     assert not proc.alive()
+
+
+def test_the_live_line_writes_plain_lines_on_change_into_a_log():
+    import io
+
+    from common.launch import LiveLine
+
+    out = io.StringIO()  # not a terminal
+    line = LiveLine(out)
+    for t in range(5):
+        line.show(f"t={t} task=approach", key="approach")
+    line.show("t=5 task=grasp", key="grasp")
+    line.say("[handover] done")
+    assert out.getvalue().splitlines() == ["t=0 task=approach", "t=5 task=grasp", "[handover] done"]
+    assert "\r" not in out.getvalue() and "\033" not in out.getvalue()
