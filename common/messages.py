@@ -144,11 +144,17 @@ MAX_POINTS = 200_000
 
 
 class HandObjectClouds(Message):
-    """perception/clouds: hand and object points (float32, base frame) and the palm pose."""
+    """perception/clouds: hand and object points (float32, base frame) and the palm pose.
 
+    ``crop_radius_m``: the points were cropped to this sphere about ``palm.position`` (the paper's
+    20 cm), so an object point near its surface may be a cut, not the object's end (v2).
+    """
+
+    SCHEMA_VERSION: ClassVar[int] = 2
     hand_points: Array(np.float32, (None, 3), max_elems=MAX_POINTS * 3)
     object_points: Array(np.float32, (None, 3), max_elems=MAX_POINTS * 3)
     palm: Pose
+    crop_radius_m: float | None = Field(default=None, gt=0.0, le=2.0)
 
 
 MAX_GRASPS = 2_000

@@ -31,7 +31,7 @@ The gripper's shape (closing region, finger and palm volumes, opening) comes fro
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -56,6 +56,10 @@ class AnalyticParams:
     friction_cone_deg: float = 25.0
     contact_depth: float = 0.0854   # hand-frame z at which the contact centre sits (pad middle)
     hand_margin: float = 0.01       # clearance (m) kept from every hand point
+    # Object points within this of the crop sphere's surface (perception's 20 cm about the palm)
+    # are where the cloud was cut, not where the object ends: a gripper reaching there meets the
+    # unseen rest (seen: the palm pushed into a book and a plate beyond the crop, the giver let go)
+    crop_band: float = 0.015
     approach_corridor: float = 0.10  # the straight approach from the standoff must be free too
     object_collision_tolerance: int = 2  # stray points (sensor noise) tolerated in the gripper
     # Clearance (m) kept between the open gripper and object points: a partial view
@@ -93,6 +97,8 @@ class Frame:
     raw: np.ndarray          # (M, 3) the observed object points only (what a learned model sees)
     observed: np.ndarray     # (N,) bool: points[i] was seen (False: mirrored back-side guess)
     sheet: bool = False      # the seen surface is a thin sheet (`is_sheet`): no back guessed
+    # (C, 3) seen object points near the crop sphere's surface: the object may go on past them
+    cut: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -176,7 +182,7 @@ def is_sheet(points: np.ndarray, params: AnalyticParams) -> bool:
 
 
 def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np.ndarray | None,
-                  params: AnalyticParams, rng: np.random.Generator) -> Frame:
+                  params: AnalyticParams, rng: np.random.Generator, crop_radius_m: float | None = None) -> Frame:
     obj = np.asarray(object_points, np.float64).reshape(-1, 3)
     hand = _subsample(np.asarray(hand_points, np.float64).reshape(-1, 3), params.max_hand_points, rng)
     obj = voxel_downsample(obj, params.voxel)
@@ -201,7 +207,11 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
             pts, normals = np.concatenate([pts, back]), np.concatenate([normals, back_n])
             observed = np.r_[observed, np.zeros(len(back), bool)]
     c = pts[observed].mean(axis=0) if len(pts) else np.zeros(3)
-    return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), raw, observed, sheet)
+    cut = np.zeros((0, 3))
+    if crop_radius_m is not None and palm_T is not None and len(obj):
+        r = np.linalg.norm(obj - np.asarray(palm_T, float)[:3, 3], axis=1)
+        cut = obj[r >= crop_radius_m - params.crop_band]
+    return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), raw, observed, sheet, cut)
 
 
 # --- candidates --------------------------------------------------------------------------------
@@ -365,6 +375,26 @@ def swept_gripper_mask(local: np.ndarray, width: float, margin: float, corridor:
     return hit
 
 
+def reaches_past_crop(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> np.ndarray:
+    """(G,) True where the gripper's footprint (palm and fingers seen along z, from the approach
+    corridor up to the fingertips) holds more than ``object_collision_tolerance`` points where
+    the crop cut the object: the object goes on there, unseen, toward the palm."""
+    if not len(frame.cut) or not len(poses):
+        return np.zeros(len(poses), bool)
+    local = _local(poses, frame.cut)
+    tip = gr.FINGER_BASE_Z + gr.FINGER_LENGTH
+    foot = ((np.abs(local[..., 0]) <= gr.PALM_HALF_EXTENTS[0] + params.object_margin)
+            & (np.abs(local[..., 1]) <= gr.PALM_HALF_EXTENTS[1] + params.object_margin)
+            & (local[..., 2] >= -params.approach_corridor) & (local[..., 2] <= tip))
+    return foot.sum(axis=1) > params.object_collision_tolerance
+
+
+def blocked(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> np.ndarray:
+    """(G,) the grasps the set drops whatever their score: `hand_collision` (the paper's filter)
+    or `reaches_past_crop`."""
+    return hand_collision(frame, poses, params) | reaches_past_crop(frame, poses, params)
+
+
 def hand_collision(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> np.ndarray:
     """(G,) True where the open gripper, or its straight approach from the standoff, comes within
     hand_margin of a hand point."""
@@ -486,7 +516,7 @@ def sample(frame: Frame, n: int, rng: np.random.Generator, params: AnalyticParam
             break
         s, w = score(frame, cand, params)
         good = s > 0
-        good[good] &= ~hand_collision(frame, cand[good], params)
+        good[good] &= ~blocked(frame, cand[good], params)
         keep_p.append(cand[good]); keep_s.append(s[good]); keep_w.append(w[good])
         total += int(good.sum())
         if total >= n:

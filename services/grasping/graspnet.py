@@ -371,7 +371,7 @@ class GraspNetBackend:
         poses[:, :3, 3] = t.cpu().numpy() + ctx.centre
         s, w = self.score(ctx, frame, poses)
         keep = s > 0
-        keep[keep] &= ~analytic.hand_collision(frame, poses[keep], self.analytic)
+        keep[keep] &= ~analytic.blocked(frame, poses[keep], self.analytic)
         order = np.nonzero(keep)[0][np.argsort(-s[keep])][:n]
         return poses[order], s[order], w[order]
 

@@ -163,10 +163,12 @@ class GraspPipeline:
         return state
 
     def process(self, object_points: np.ndarray, hand_points: np.ndarray,
-                palm_T: np.ndarray | None = None) -> FrameResult:
+                palm_T: np.ndarray | None = None, crop_radius_m: float | None = None) -> FrameResult:
         """One cloud in, the refined set out. Call `check_cloud` first; bad clouds raise nothing
-        here but give garbage."""
-        frame = analytic.prepare_frame(object_points, hand_points, palm_T, self.params.analytic, self.rng)
+        here but give garbage. ``crop_radius_m``: the cloud's crop sphere about the palm
+        (HandObjectClouds), so grasps reaching where it cut the object are dropped."""
+        frame = analytic.prepare_frame(object_points, hand_points, palm_T, self.params.analytic, self.rng,
+                                       crop_radius_m)
         s_ctx = self.sampler.prepare(frame)
         e_ctx = s_ctx if self.evaluator is self.sampler else self.evaluator.prepare(frame)
         carried = self._carry(palm_T)
@@ -181,7 +183,7 @@ class GraspPipeline:
             return self.evaluator.score(e_ctx, frame, poses)
 
         def hand(poses):
-            return analytic.hand_collision(frame, poses, self.params.analytic)
+            return analytic.blocked(frame, poses, self.params.analytic)
 
         def sample(n, rng):
             p, s, w = self.sampler.sample(s_ctx, frame, n, rng)

@@ -70,7 +70,7 @@ class GraspingService(Service):
             self._reject(reason)
             return
         palm = pose_to_matrix(msg.palm)
-        res = self.pipeline.process(msg.object_points, msg.hand_points, palm)
+        res = self.pipeline.process(msg.object_points, msg.hand_points, palm, msg.crop_radius_m)
         best = res.state.take(np.arange(min(cfg.publish_best, len(res.state))))
         source = msg.header.source_stamp_ns if msg.header.source_stamp_ns is not None else msg.header.stamp_ns
         out = m.GraspSet(

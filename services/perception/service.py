@@ -144,6 +144,7 @@ class PerceptionService(Service):
         self.pub.put(m.HandObjectClouds(
             header=m.Header(stamp_ns=stamp, seq=self.seq, frame_id="base", source_stamp_ns=stamp),
             hand_points=res.hand_points, object_points=res.object_points, palm=matrix_to_pose(res.palm_base),
+            crop_radius_m=self.config.crop.radius_m,
         ))
         self.metrics.count("published")
         if res.n_robot:

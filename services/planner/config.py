@@ -101,6 +101,7 @@ class PlannerConfig(ServiceConfig):
     keep_missing_s: float = Field(1.0, ge=0, description="keep the chosen grasp as a candidate this long after the grasp set dropped it (where it was last seen)")
     keep_missing_palm_m: float = Field(0.05, ge=0, description="... and past that while the giver's palm stays within this distance of where it was when the grasp was last seen: the object has not moved (ours; the palm keypoint jitters by up to 3 cm about a still hand; 0 = only keep_missing_s)")
     push_palm_margin_m: float = Field(0.015, ge=0, description="the push stops this short of the object points in front of the palm reaching it (ours: the unseen part of an object end, a stem, is not in the cloud)")
+    push_backoff_max_m: float = Field(0.02, ge=0, description="where the palm is nearer the object than push_palm_margin_m even at the grasp pose, the grasp backs off along its z by up to this, keeping 15 mm of fingertip on the object (ours: the giver lets go on 0.1 s of palm contact, before the fingers close; 0 = never behind the grasp)")
     push_giver_palm_clearance_m: float = Field(0.04, ge=0, description="the push stops before the fingertips come this close to the giver's palm keypoint (ours: the palm under an object is hidden from the camera; 0 = off)")
     track_distance_m: float = Field(0.25, gt=0, description="distance of the clear tracking pose from the object")
     drop_position: tuple[float, float, float] | None = Field(None, description="drop position of the tcp in base; None = the tcp at home (control's home mode)")

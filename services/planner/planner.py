@@ -97,7 +97,8 @@ def forearm_points(palm: np.ndarray, from_m: float, to_m: float, radius_m: float
     return pts.reshape(-1, 3).astype(np.float32)
 
 
-def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray, margin_m: float) -> np.ndarray:
+def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray, margin_m: float,
+               max_backoff_m: float = 0.0, min_pad_overlap_m: float = 0.015) -> np.ndarray:
     """The pushed grasp pose, pulled back so the gripper's palm stops ``margin_m`` short of the object.
 
     The paper pushes 5 cm past the predicted grasp for a firm grasp. Where the object ends less
@@ -106,14 +107,19 @@ def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray,
     lets go on 0.1 s of such contact while the fingers are still open, and the object falls.
     Object points in front of the palm's face count (|x| and |y| within its extent plus the
     margin: an object end offset from the fingers still meets the palm), the third nearest of
-    them (two stray depth points tolerated). The result lies on the checked line (between the
-    grasp and ``pushed``), so no new check is needed.
+    them (two stray depth points tolerated).
+
+    Where even the grasp pose leaves the palm nearer than the margin (a sheet or a book grasped
+    deep: seen in 8 of 11 household drops, the palm met the object 0.1 s before the fingers
+    closed), the pose backs off along its z by up to ``max_backoff_m``, as long as the fingertips
+    still overlap the object points between the pads by ``min_pad_overlap_m``. The result lies
+    on the checked line (standoff -> grasp -> pushed), so no new check is needed.
     """
     from common.robot import gripper as gr
 
     pts = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
     d_push = float(np.linalg.norm(pushed[:3, 3] - grasp[:3, 3]))
-    if not len(pts) or d_push <= 0.0:
+    if not len(pts):
         return pushed
     R, t = grasp[:3, :3], grasp[:3, 3]
     local = (pts - t) @ R  # the points in the grasp's hand frame
@@ -124,9 +130,26 @@ def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray,
     if not len(ahead):
         return pushed
     # the third nearest point: two stray depth points (sensor noise) do not cancel the push
-    nearest = float(np.partition(ahead, min(2, len(ahead) - 1))[min(2, len(ahead) - 1)])
+    nearest = _third_nearest(ahead)
     room = nearest - gr.FINGER_BASE_Z - margin_m  # how far the palm may still advance
-    return _push_to(grasp, pushed, float(np.clip(room, 0.0, d_push)))
+    if room >= 0.0 or max_backoff_m <= 0.0:
+        return _push_to(grasp, pushed, float(np.clip(room, 0.0, d_push))) if d_push > 0.0 else pushed
+    # back off: the object's near end between the pads must stay under the fingertips
+    pads = ((np.abs(local[:, 0]) <= gr.FINGER_WIDTH / 2) & (np.abs(local[:, 1]) <= gr.MAX_WIDTH / 2)
+            & (local[:, 2] > 0.0))
+    if not pads.any():
+        return _push_to(grasp, pushed, 0.0) if d_push > 0.0 else pushed
+    tip = gr.FINGER_BASE_Z + gr.FINGER_LENGTH
+    allowed = tip - min_pad_overlap_m - _third_nearest(local[pads, 2])
+    back = float(np.clip(min(-room, max_backoff_m, allowed), 0.0, None))
+    out = np.array(grasp, dtype=np.float64, copy=True)
+    out[:3, 3] = t - back * R[:, 2]
+    return out
+
+
+def _third_nearest(z: np.ndarray) -> float:
+    k = min(2, len(z) - 1)
+    return float(np.partition(z, k)[k])
 
 
 def limit_push_at_palm(grasp: np.ndarray, pushed: np.ndarray, palm: np.ndarray, clearance_m: float) -> np.ndarray:
@@ -279,7 +302,8 @@ class Planner:
         if decision.latch_grasp and sel is not None and sel.found and not self.held:
             pushed = sel.pushed
             if clouds is not None and sel.grasp is not None:
-                pushed = limit_push(sel.grasp, sel.pushed, np.asarray(clouds.object_points), cfg.push_palm_margin_m)
+                pushed = limit_push(sel.grasp, sel.pushed, np.asarray(clouds.object_points), cfg.push_palm_margin_m,
+                                    cfg.push_backoff_max_m)
                 pushed = limit_push_at_palm(sel.grasp, pushed, np.asarray(clouds.palm.position),
                                             cfg.push_giver_palm_clearance_m)
             self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, pushed, sel.standoff)

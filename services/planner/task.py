@@ -434,7 +434,9 @@ class TaskModel:
             mem.presented = False
             self.still.reset()
 
-        holding = obs.grasped and obs.gripper_width_m > p.empty_width_m
+        # the gripper's grasp flag decides: a letter or a card held between the pads reads under
+        # empty_width_m (seen: a spoon held at 1.6 mm let go as "closed on nothing")
+        holding = obs.grasped
         gripper_open = obs.gripper_width_m >= p.open_width_m
         at_standoff = (
             obs.standoff_pos_err_m is not None and obs.standoff_pos_err_m <= p.at_standoff_pos_m

@@ -169,3 +169,33 @@ def test_a_sheet_is_not_given_a_mirrored_back_and_is_pinched_at_its_edge(rng):
     # and the sampler returns grasps for it
     p, s, _ = analytic.sample(frame, 50, rng, params)
     assert len(p) > 0 and np.all(s > 0)
+
+
+def test_grasps_reaching_where_the_crop_cut_the_object_are_blocked(rng):
+    """A 40 cm bar held in the middle and cropped 19 cm about the palm: its cropped ends are cuts,
+    so a grasp approaching along the bar from an end would drive the palm into the unseen rest;
+    a grasp across the bar near the palm is fine."""
+    palm = np.eye(4)
+    palm[:3, 3] = OBJ
+    bar = box_cloud(OBJ, (0.20, 0.015, 0.015), 3000, VIEW, rng)  # half extents
+    kept = bar[np.linalg.norm(bar - OBJ, axis=1) <= 0.19]
+    frame = analytic.prepare_frame(kept, np.zeros((0, 3)), palm, P, rng, crop_radius_m=0.19)
+    assert len(frame.cut) > 10 and np.all(np.linalg.norm(frame.cut - OBJ, axis=1) >= 0.19 - P.crop_band)
+
+    def pose(z_axis, y_axis, contact):
+        z, y = np.asarray(z_axis, float), np.asarray(y_axis, float)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+        T[:3, 3] = contact - P.contact_depth * z
+        return T
+
+    # along the bar (+x), pinching it 3 cm inside the crop's cut end at x = -0.19
+    along = pose([1, 0, 0], [0, 1, 0], OBJ + [-0.16, 0, 0])
+    # across the bar from above, 8 cm from the palm
+    across = pose([0, 0, -1], [0, 1, 0], OBJ + [0.08, 0, 0])
+    hit = analytic.reaches_past_crop(frame, np.stack([along, across]), P)
+    assert hit.tolist() == [True, False]
+    assert analytic.blocked(frame, np.stack([along, across]), P).tolist() == [True, False]
+    # without the crop radius nothing is known to be cut
+    plain = analytic.prepare_frame(kept, np.zeros((0, 3)), palm, P, rng)
+    assert not analytic.reaches_past_crop(plain, np.stack([along, across]), P).any()

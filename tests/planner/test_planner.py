@@ -294,6 +294,29 @@ def test_push_stops_short_of_the_object_reaching_the_palm():
     np.testing.assert_allclose(limit_push(grasp, pushed, stray, 0.01), pushed)
 
 
+def test_a_grasp_too_deep_for_the_palm_backs_off_while_the_pads_still_hold():
+    from services.planner.planner import limit_push
+
+    grasp = np.eye(4)
+    pushed = grasp.copy()
+    pushed[2, 3] = 0.05
+    # a sheet whose seen near edge is 4 mm behind the palm's face at the grasp pose (the
+    # third nearest point, 6.5 mm further on, counts)
+    z = np.linspace(0.0584 - 0.004, 0.25, 60)
+    obj = np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=1)
+    out = limit_push(grasp, pushed, obj, margin_m=0.015, max_backoff_m=0.02)
+    # backed off until the palm is 15 mm short of it: 0.015 - (0.0066 - 0.004) = 12.4 mm
+    np.testing.assert_allclose(out[2, 3], -(0.015 - (2 * (0.25 - 0.0544) / 59 - 0.004)), atol=1e-4)
+    np.testing.assert_allclose(out[:3, :3], grasp[:3, :3])
+    # no back-off allowed: the grasp pose itself, never a push
+    np.testing.assert_allclose(limit_push(grasp, pushed, obj, 0.015), grasp)
+    # an object whose near end lies 1 cm behind the fingertips: backing off would slip it out
+    short = np.stack([np.zeros(5), np.zeros(5), np.linspace(0.1024, 0.104, 5)], axis=1)
+    far_palm = np.concatenate([short, [[0.02, 0.08, 0.06]] * 3])  # and something near the palm
+    out = limit_push(grasp, pushed, far_palm, margin_m=0.015, max_backoff_m=0.02)
+    assert out[2, 3] == 0.0
+
+
 def test_a_choice_failing_its_checks_is_held_briefly_and_never_grasped(planner, monkeypatch):
     from services.planner.select import CheckReport
 
