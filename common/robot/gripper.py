@@ -40,6 +40,7 @@ __all__ = [
     "gripper_boxes",
     "closing_region",
     "points_in_closing_region",
+    "in_palm_footprint",
     "gripper_collision",
     "gripper_min_distance",
     "control_points",
@@ -221,6 +222,14 @@ def _box_signed_distance(local: tuple[np.ndarray, np.ndarray, np.ndarray], box: 
     outside = np.sqrt(sum(np.maximum(qa, 0.0) ** 2 for qa in q))
     inside = np.minimum(np.maximum(np.maximum(q[0], q[1]), q[2]), 0.0)
     return outside + inside
+
+
+def in_palm_footprint(local: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """(...,) bool: points given in the hand frame (..., 3) lie within the palm's x-y extent grown
+    by ``margin``, i.e. the palm meets them if the hand moves far enough along its z."""
+    local = np.asarray(local)
+    return ((np.abs(local[..., 0]) <= PALM_HALF_EXTENTS[0] + margin)
+            & (np.abs(local[..., 1]) <= PALM_HALF_EXTENTS[1] + margin))
 
 
 def points_in_closing_region(grasps: np.ndarray, points: np.ndarray,

@@ -383,8 +383,7 @@ def reaches_past_crop(frame: Frame, poses: np.ndarray, params: AnalyticParams) -
         return np.zeros(len(poses), bool)
     local = _local(poses, frame.cut)
     tip = gr.FINGER_BASE_Z + gr.FINGER_LENGTH
-    foot = ((np.abs(local[..., 0]) <= gr.PALM_HALF_EXTENTS[0] + params.object_margin)
-            & (np.abs(local[..., 1]) <= gr.PALM_HALF_EXTENTS[1] + params.object_margin)
+    foot = (gr.in_palm_footprint(local, params.object_margin)
             & (local[..., 2] >= -params.approach_corridor) & (local[..., 2] <= tip))
     return foot.sum(axis=1) > params.object_collision_tolerance
 

@@ -123,8 +123,7 @@ def limit_push(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray,
         return pushed
     R, t = grasp[:3, :3], grasp[:3, 3]
     local = (pts - t) @ R  # the points in the grasp's hand frame
-    between = ((np.abs(local[:, 0]) <= gr.PALM_HALF_EXTENTS[0] + margin_m)
-               & (np.abs(local[:, 1]) <= gr.PALM_HALF_EXTENTS[1] + margin_m))
+    between = gr.in_palm_footprint(local, margin_m)
     ahead = local[between, 2]
     ahead = ahead[ahead > 0.0]
     if not len(ahead):
