@@ -71,7 +71,8 @@ from common import messages as m  # noqa: E402
 from common.geometry import make_transform, matrix_to_pose, matrix_to_quat, rot_axis  # noqa: E402
 from services.planner.config import PlannerConfig  # noqa: E402
 from services.planner.planner import Planner  # noqa: E402
-from services.planner.select import CheckParams, RobotChecker, grasp_cost, make_candidates, pose_error  # noqa: E402
+from services.planner.checks import CheckParams, RobotChecker  # noqa: E402
+from services.planner.select import grasp_cost, make_candidates, pose_error  # noqa: E402
 
 FPS = 15
 MS = 1_000_000

@@ -15,7 +15,8 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.service import ServiceConfig
-from services.planner.select import CheckParams, SelectionWeights
+from services.planner.checks import CheckParams
+from services.planner.select import SelectionWeights
 from services.planner.task import TaskParams
 
 

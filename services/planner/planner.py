@@ -7,7 +7,7 @@ rate; it publishes what comes back. Everything between is here, so that tests an
 
 1. freshness (DESIGN deadlines on the clock in use: clouds and grasps 0.3 s, robot state 20 ms;
    anything stamped more than 5 ms in the future is refused and counted);
-2. grasp selection (`select.select_grasp` with the Panda checks of `select.RobotChecker`) while
+2. grasp selection (`select.select_grasp` with the Panda checks of `checks.RobotChecker`) while
    the robot is not executing a grasp, biased to the previous choice;
 3. the task model (`task.TaskModel`) on an `Observation` of it all;
 4. the command of the chosen action, with the hand points (downsampled) as obstacles for
@@ -29,7 +29,8 @@ from common import messages as m
 from common.geometry import matrix_to_pose, pose_to_matrix
 from common.robot.gripper import HAND_TCP_OFFSET
 from services.planner.config import PlannerConfig
-from services.planner.select import RobotChecker, Selection, clear_pose, pose_error, select_grasp
+from services.planner.checks import RobotChecker
+from services.planner.select import Selection, clear_pose, pose_error, select_grasp
 from services.planner.task import Decision, Observation, TaskModel
 
 log = logging.getLogger(__name__)

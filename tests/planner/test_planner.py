@@ -8,7 +8,8 @@ import pytest
 from common import messages as m
 from services.planner.config import PlannerConfig
 from services.planner.planner import Planner
-from services.planner.select import CheckParams, RobotChecker, make_candidates, select_grasp
+from services.planner.checks import CheckParams, RobotChecker
+from services.planner.select import make_candidates, select_grasp
 from tests.planner import scene
 
 MS = 1_000_000

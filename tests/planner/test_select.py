@@ -148,7 +148,7 @@ def test_clear_pose_keeps_away_from_the_hand():
 def test_rrt_validity_refuses_states_past_its_deadline():
     import time
 
-    from services.planner.select import CheckParams, RobotChecker, _Validity
+    from services.planner.checks import CheckParams, RobotChecker, _Validity
 
     chk = RobotChecker(CheckParams())
     q = np.asarray(chk.kin.limits.q_home, dtype=np.float64)
