@@ -48,6 +48,7 @@ import numpy as np
 
 from common.geometry import pose_distance, rotation_angle
 
+
 @dataclass(frozen=True)
 class SelectionWeights:
     w_s: float = 1.0
