@@ -105,6 +105,10 @@ def table(episodes: list[dict], title: str, by_orientation: bool) -> str:
     return "\n".join(lines)
 
 
+def _num(x) -> str:
+    return "-" if x is None else f"{x:.3g}"
+
+
 def print_report(summary: dict, label: str) -> None:
     eps = summary["episodes"]
     groups: dict[str, list[dict]] = defaultdict(list)
@@ -203,10 +207,11 @@ def main(argv: list[str] | None = None) -> int:
                           args.cell, args.first_seed, args.record)
         print_report(paper, "paper")
         print("\nours / paper:")
+        print(f"  {'':<20} {'ours':>10} {'paper':>10}")
         for key in ("success_rate", "median_time_s", "latency_p50_ms", "hand_contact_rate"):
             a, b = ours.get(key), paper.get(key)
             ratio = f"{a / b:.2f}" if a is not None and b else "-"
-            print(f"  {key:<20} {a!s:>10} {b!s:>10}  ratio {ratio}")
+            print(f"  {key:<20} {_num(a):>10} {_num(b):>10}  ratio {ratio}")
         out["paper"] = paper
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
