@@ -32,7 +32,7 @@ from common.robot.kinematics import PandaKinematics
 from common.robot.limits import PANDA, JointLimits
 
 __all__ = ["PathResult", "CartesianPath", "StateChecker", "interpolate", "straight_line_free",
-           "shortcut", "rrt_connect", "plan_joint_path", "cartesian_line"]
+           "via_point_path", "shortcut", "rrt_connect", "plan_joint_path", "cartesian_line"]
 
 IsFree = Callable[[np.ndarray], bool]
 DEFAULT_STEP = 0.02  # rad: largest joint change between two checked states
@@ -118,6 +118,58 @@ def straight_line_free(q0: np.ndarray, q1: np.ndarray, is_free: IsFree,
                        step: float = DEFAULT_STEP) -> bool:
     """True if every state on the joint-space segment q0 -> q1 (at `step` resolution) is free."""
     return _all_free(interpolate(q0, q1, step), is_free)
+
+
+def _bisection_order(n: int) -> np.ndarray:
+    """0..n in an order that halves the gaps: the middle first, then the quarters, ... (a collision
+    anywhere on a segment is found after a few states, not after walking up to it)."""
+    order, seen, parts = [], set(), 1
+    while len(order) < n + 1:
+        for k in range(parts + 1):
+            i = int(round(k * n / parts))
+            if i not in seen:
+                seen.add(i)
+                order.append(i)
+        parts *= 2
+    return np.asarray(order, dtype=np.int64)
+
+
+def via_point_path(q0: np.ndarray, q1: np.ndarray, waypoints: np.ndarray, is_free: IsFree,
+                   step: float = DEFAULT_STEP) -> np.ndarray | None:
+    """The shortest path q0 -> w -> q1 of two straight segments through one of `waypoints` (K, 7)
+    that is free at `step` resolution, as (3, 7); None if no waypoint gives one.
+
+    Every waypoint is checked at once, level by level in bisection order: each round checks a
+    few more states of both segments of every waypoint still alive in one batch, so the
+    waypoints that collide (most) drop out after a few states. Where the straight line is
+    blocked this finds a detour in milliseconds that RRT-Connect, one state at a time through
+    Python, needs 100-200 ms for (the planner tries it before the RRT).
+    """
+    q0, q1 = np.asarray(q0, dtype=np.float64), np.asarray(q1, dtype=np.float64)
+    W = np.asarray(waypoints, dtype=np.float64).reshape(-1, 7)
+    if not len(W):
+        return None
+    batch = getattr(is_free, "batch", None)
+    check = batch if batch is not None else (lambda Q: np.array([bool(is_free(q)) for q in Q]))
+    length = np.linalg.norm(W - q0, axis=1) + np.linalg.norm(q1 - W, axis=1)
+    W = W[np.argsort(length, kind="stable")]
+    # one fraction grid for all waypoints, fine enough for the longest segment
+    n = max(1, int(np.ceil(max(np.abs(W - q0).max(), np.abs(q1 - W).max()) / step)))
+    ts = np.linspace(0.0, 1.0, n + 1)[_bisection_order(n)][1:]  # t = 0 is q0 (or w, below)
+    alive = check(W)
+    pos, size = 0, 2
+    while pos < len(ts) and alive.any():
+        t = ts[pos:pos + size]
+        idx = np.flatnonzero(alive)
+        w = W[idx][:, None, :]
+        seg1 = q0 + t[None, :, None] * (w - q0)
+        seg2 = w + t[None, :, None] * (q1 - w)
+        ok = check(np.concatenate([seg1, seg2], axis=1).reshape(-1, 7)).reshape(len(idx), -1).all(axis=1)
+        alive[idx[~ok]] = False
+        pos, size = pos + size, size * 2
+    if not alive.any():
+        return None
+    return np.stack([q0, W[int(np.flatnonzero(alive)[0])], q1])
 
 
 def _path_free(path: np.ndarray, is_free: IsFree, step: float) -> bool:

@@ -30,10 +30,16 @@ In cost order, the first candidate that passes every check is chosen:
      touch the hand points (`gripper_collision`).
   3. A collision-free joint path from the current configuration to the standoff, with
      ``path_clearance_m`` (3 cm) along it (or, when the arm is already nearer the hand than that, never
-     nearer than it is): the straight line first, RRT-Connect (`common.robot.paths`) only when
-     the line is blocked (at most ``max_rrt_per_tick`` per tick, each within ``rrt_time_s``; a
-     candidate whose RRT failed gets only the straight line for ``rrt_backoff_ticks`` ticks, so
-     the next candidates get the tick's budget).
+     nearer than it is): the straight line first; when it is blocked, a detour through one
+     waypoint (`via_path`, all waypoints checked in one batch, a few ms; for at most
+     ``max_via_per_tick`` candidates a tick); RRT-Connect (`common.robot.paths`) only when
+     both are blocked. The RRT waits for the end of the tick: the checks go on down the cost
+     order for a candidate with a straight line, then the RRT runs for the cheaper candidates
+     whose line was blocked (at most ``max_rrt_per_tick``, each within ``rrt_time_s``) and the
+     first that gets a path wins; else the straight-line one does. So an RRT that fails, or a
+     budget spent on one, no longer leaves a tick with a feasible grasp empty (bench:
+     feasible_found). A candidate whose RRT failed gets only the straight line for
+     ``rrt_backoff_ticks`` ticks.
   4. A collision-free Cartesian line from the standoff to the grasp, walked at ``line_step_m``
      spacing, keeping the smaller ``line_clearance_m`` (1.5 cm) from the hand; then the push
      beyond the grasp, as far as ``push_m`` while it keeps that clearance (ours: a full 5 cm
@@ -70,6 +76,8 @@ class CheckParams:
     path_step_rad: float = 0.04
     rrt_time_s: float = 0.05
     max_rrt_per_tick: int = 1
+    via_waypoints: int = 64
+    max_via_per_tick: int = 4
     rrt_backoff_ticks: int = 5
     max_checked: int = 64
     ik_pos_tol_m: float = 1e-3
@@ -193,6 +201,12 @@ class RobotChecker:
         self._rrt_backoff: dict[tuple[int, bool], int] = {}  # key -> ticks left without RRT
         self.last_ik_s = 0.0
         self._rng = np.random.default_rng(0)
+        # the detour waypoints' offsets from the blocked line's midpoint: drawn once, so the same
+        # scene gets the same detour every tick (a new random one each tick would hand control a
+        # new path each time) and the benchmarks repeat
+        k = self.p.via_waypoints
+        self._via_offsets = (np.array([0.25, 0.5, 0.8])[np.arange(k) % 3][:, None]
+                             * np.random.default_rng(7).normal(size=(k, 7)))
         self._q_clearance: float | None = None  # clearance of the current configuration, per update
         self._grip_c, self._grip_r = self._gripper_spheres()
         self.bank = SeedBank()
@@ -380,22 +394,53 @@ class RobotChecker:
         The path keeps ``path_clearance_m`` from the hand, or, when the arm is already closer
         than that (tracking a hand that came nearer), never gets closer than it is now.
         """
-        from common.robot import paths
+        path = self.straight_path(q_goal, slack)
+        if path is not None:
+            return path, "straight"
+        if rrt_left <= 0:
+            return None, "path_blocked"
+        path = self.rrt_path(q_goal, slack)
+        return (None, "path_blocked") if path is None else (path, "rrt")
 
+    def _path_validity(self, slack: float) -> "_Validity":
         need = self.p.path_clearance_m - slack
         if len(self.hand):
             need = max(0.0, min(need, self.current_clearance() - 0.005))
-        checker = _Validity(self, need)
-        if paths.straight_line_free(self.q, q_goal, checker, step=self.p.path_step_rad):
-            return np.stack([self.q, q_goal]), "straight"
-        if rrt_left <= 0:
-            return None, "path_blocked"
+        return _Validity(self, need)
+
+    def straight_path(self, q_goal: np.ndarray, slack: float = 0.0) -> np.ndarray | None:
+        """[q, q_goal] when the straight joint-space line keeps the path clearance, else None."""
+        from common.robot import paths
+
+        if paths.straight_line_free(self.q, q_goal, self._path_validity(slack), step=self.p.path_step_rad):
+            return np.stack([self.q, q_goal])
+        return None
+
+    def via_path(self, q_goal: np.ndarray, slack: float = 0.0) -> np.ndarray | None:
+        """A detour of two straight segments through one waypoint (`paths.via_point_path`), or None.
+
+        Waypoints: home, and ``via_waypoints`` random configurations about the midpoint of the
+        blocked line (spreads of 0.25, 0.5 and 0.8 rad): where the arm is near the hand, the way
+        round it is usually a bend of the elbow or shoulder out of the hand's side.
+        """
+        from common.robot import paths
+
+        if not len(self._via_offsets):
+            return None
+        mid = 0.5 * (self.q + np.asarray(q_goal, dtype=np.float64))
+        W = np.concatenate([np.asarray(self.kin.limits.q_home, dtype=np.float64)[None],
+                            self.kin.limits.clip(mid + self._via_offsets)])
+        return paths.via_point_path(self.q, q_goal, W, self._path_validity(slack), step=self.p.path_step_rad)
+
+    def rrt_path(self, q_goal: np.ndarray, slack: float = 0.0) -> np.ndarray | None:
+        """An RRT-Connect path within ``rrt_time_s`` keeping the path clearance, else None."""
+        from common.robot import paths
+
+        checker = self._path_validity(slack)
         checker.deadline = time.perf_counter() + self.p.rrt_time_s
         res = paths.rrt_connect(self.q, q_goal, checker, time_limit=self.p.rrt_time_s,
                                 step=self.p.path_step_rad)
-        if not res.success:
-            return None, "path_blocked"
-        return np.asarray(res.path, dtype=np.float64), "rrt"
+        return np.asarray(res.path, dtype=np.float64) if res.success else None
 
     def grasp_line(self, standoff: np.ndarray, grasp: np.ndarray, pushed: np.ndarray,
                    q_standoff: np.ndarray, slack: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
@@ -451,17 +496,17 @@ class RobotChecker:
         end[:3, 3] = a + (dists[last - 1] if last >= 1 else 0.0) * direction
         return Q[:last + 1], end
 
-    def hand_between_fingers(self, grasp: np.ndarray) -> bool:
+    def hand_between_fingers(self, grasp: np.ndarray, slack: float = 0.0) -> bool:
         """Hand points in the volume the pads sweep when they close at this pose (grown by
         ``closing_clearance_m``): closing there would pinch the giver's thumb or fingers beside the
         object, which the open-gripper and line checks cannot see (seen: five of fifteen eval
         episodes ended in hand contact as the pads closed on a thumb). Two stray depth points
-        are tolerated, as in the push limit."""
+        are tolerated, as in the push limit. ``slack``: the previous choice's hysteresis."""
         from common.robot.gripper import points_in_closing_region
 
         if not len(self.hand):
             return False
-        inside = points_in_closing_region(grasp, self.hand, margin=self.p.closing_clearance_m)
+        inside = points_in_closing_region(grasp, self.hand, margin=max(0.0, self.p.closing_clearance_m - slack))
         return int(np.count_nonzero(inside)) > 2
 
     def gripper_clear(self, grasp: np.ndarray) -> bool:
@@ -515,6 +560,8 @@ class RobotChecker:
             return order
         inside = points_in_closing_region(cands.grasp[order], self.hand, margin=p.closing_clearance_m)
         pinch = np.count_nonzero(np.asarray(inside).reshape(len(order), -1), axis=1) > 2
+        for r in np.flatnonzero(pinch & (sl > 0)):  # the previous choice: its hysteresis, as below
+            pinch[r] = self.hand_between_fingers(cands.grasp[order[r]], sl[r])
         reject("hand_between_fingers", int(pinch.sum()))
         order, sl = order[~pinch], sl[~pinch]
         if not len(order):
@@ -561,7 +608,24 @@ class RobotChecker:
         survivors = blocks()
         pending, exhausted = np.zeros(0, dtype=np.int64), False
 
-        n_ik_ok, checked, rrt_left = 0, 0, p.max_rrt_per_tick
+        n_ik_ok, checked, vias_left = 0, 0, p.max_via_per_tick
+        # the cheapest candidates (up to max_rrt_per_tick) that passed every check but the
+        # straight joint path, waiting for their RRT: (index, q_standoff, line, pushed)
+        deferred: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+
+        def finish(fallback: Feasible | None) -> CheckReport:
+            """The tick's answer: the first deferred candidate whose RRT succeeds (each is cheaper
+            than the fallback, found after them in cost order), else the fallback (a
+            straight-line candidate, or None)."""
+            self._trim_seeds()
+            for i, q_s, line, pushed in deferred:
+                path = self.rrt_path(q_s, slack[i])
+                if path is not None:
+                    return CheckReport(Feasible(i, q_s, path, "rrt", line, pushed), n_ik_ok, checked, rejected)
+                reject("path_blocked")
+                self._rrt_backoff[keys[i]] = p.rrt_backoff_ticks + 1  # counted down from the next tick
+            return CheckReport(fallback, n_ik_ok, checked, rejected)
+
         # a candidate whose RRT just failed gets only the straight line for a few ticks: the
         # cheapest candidate is checked first every tick, and re-running its failing RRT would
         # spend every tick's budget on it (seen: 13 s of tracking, one RRT failure a tick)
@@ -599,10 +663,10 @@ class RobotChecker:
                 i = int(i)
                 if checked >= p.max_checked:
                     reject("check_budget")
-                    return CheckReport(None, n_ik_ok, checked, rejected)
+                    return finish(None)
                 if checked and time.perf_counter() > t_end:
                     reject("time_budget")
-                    return CheckReport(None, n_ik_ok, checked, rejected)
+                    return finish(None)
                 if p.ik_mode == "batched":
                     if not ok[r] and not resumed:
                         rows = np.flatnonzero(~ok)
@@ -634,25 +698,25 @@ class RobotChecker:
                     continue
                 line, pushed = walked
                 # (at the grasp pose this passed the prefilter; the push may end elsewhere)
-                if self.hand_between_fingers(pushed):
+                if self.hand_between_fingers(pushed, slack[i]):
                     reject("hand_between_fingers")
                     continue
-                if time.perf_counter() > t_end:
-                    rrt_left = 0
-                backoff = keys[i] in self._rrt_backoff
-                path, kind = self.joint_path(q_s, 0 if backoff else rrt_left, slack[i])
-                if path is None and not backoff and rrt_left > 0:
-                    rrt_left -= 1  # an RRT ran and failed
-                    self._rrt_backoff[keys[i]] = p.rrt_backoff_ticks + 1  # counted down from the next tick
-                if kind == "rrt":
-                    rrt_left -= 1
+                # the joint path: the straight line now; a candidate that needs an RRT waits for
+                # the end of the tick (`finish`), so that a costlier candidate with a straight line
+                # is found first and an RRT that fails or overruns does not leave the tick empty
+                path, kind = self.straight_path(q_s, slack[i]), "straight"
+                if path is None and vias_left > 0 and time.perf_counter() <= t_end:
+                    vias_left -= 1
+                    path, kind = self.via_path(q_s, slack[i]), "via"
                 if path is None:
-                    reject(kind)
+                    if (len(deferred) < p.max_rrt_per_tick and keys[i] not in self._rrt_backoff
+                            and time.perf_counter() <= t_end):
+                        deferred.append((i, q_s, line, pushed))
+                    else:
+                        reject("path_blocked")
                     continue
-                self._trim_seeds()
-                return CheckReport(Feasible(i, q_s, path, kind, line, pushed), n_ik_ok, checked, rejected)
-        self._trim_seeds()
-        return CheckReport(None, n_ik_ok, checked, rejected)
+                return finish(Feasible(i, q_s, path, kind, line, pushed))
+        return finish(None)
 
     def _trim_seeds(self) -> None:
         if len(self._seeds) > 4096:  # grasp ids keep coming: forget the oldest

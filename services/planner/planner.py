@@ -416,7 +416,7 @@ class Planner:
             target, grasp_id = sel.standoff, sel.grasp_id
             if sel.path_kind == HELD and self._rrt_path is not None and self._rrt_path[0] == sel.key:
                 mode, path = "follow_path", self._rrt_path[1]  # keep following the checked path
-            elif sel.path_kind == "rrt":
+            elif sel.path_kind in ("via", "rrt"):
                 # the straight line is blocked: follow the checked path, the same one every tick
                 # while it stays blocked, so control is not handed a new random path each time
                 if self._rrt_path is None or self._rrt_path[0] != sel.key:

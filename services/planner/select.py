@@ -132,7 +132,7 @@ class Feasible:
     index: int
     q_standoff: np.ndarray  # (7,)
     path: np.ndarray  # (K, 7) from the current configuration to the standoff
-    path_kind: Literal["straight", "rrt"]
+    path_kind: Literal["straight", "via", "rrt"]
     line: np.ndarray  # (L, 7) standoff -> pushed grasp
     pushed: np.ndarray | None = None  # (4, 4) where the line ends: the push shortened if needed
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from common import messages as m
+from common.robot.paths import interpolate
 from services.planner.config import PlannerConfig
 from services.planner.planner import Planner
 from services.planner.checks import CheckParams, RobotChecker
@@ -165,22 +166,74 @@ def test_blocked_straight_line_needs_rrt(shared_checker):
         assert np.all(chk.valid(path, chk.p.path_clearance_m))
 
 
+def test_a_blocked_straight_line_gets_a_detour_through_one_waypoint(shared_checker):
+    chk = shared_checker
+    kin = chk.kin
+    q_home = np.asarray(kin.limits.q_home, float)
+    swing = np.array([0.9, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # of the base joint, through home
+    q_start, q_goal = q_home - swing, q_home + swing
+    # a small cluster of points where the middle of the swing puts the hand
+    blob = (kin.fk(q_home, "hand")[:3, 3] + np.random.default_rng(3).normal(0, 0.01, (60, 3))).astype(np.float32)
+    chk.update(q_start, blob)
+    assert chk.valid(np.stack([q_start, q_goal]), chk.p.path_clearance_m).all()
+    assert chk.straight_path(q_goal) is None
+    via = chk.via_path(q_goal)
+    assert via is not None and via.shape == (3, 7)
+    np.testing.assert_allclose(via[[0, -1]], [q_start, q_goal])
+    dense = np.concatenate([interpolate(a, b, chk.p.path_step_rad) for a, b in zip(via[:-1], via[1:])])
+    assert np.all(chk.valid(dense, chk.p.path_clearance_m))
+    # the same scene gets the same detour (control is not handed a new path every tick)
+    np.testing.assert_allclose(chk.via_path(q_goal), via)
+
+
 def test_a_failed_rrt_is_not_rerun_on_the_next_ticks(shared_checker, monkeypatch):
     chk = shared_checker
     c = make_candidates(scene.grasp_poses()[0][None], [0.9], None, PlannerConfig().weights())
     chk.update(np.asarray(chk.kin.limits.q_home, float), np.zeros((0, 3)))
-    rrt_allowed = []
-
-    def blocked(q_goal, rrt_left, slack=0.0):  # the straight line and any RRT fail
-        rrt_allowed.append(rrt_left > 0)
-        return None, "path_blocked"
-
-    monkeypatch.setattr(chk, "joint_path", blocked)
+    rrts = []
+    monkeypatch.setattr(chk, "straight_path", lambda q_goal, slack=0.0: None)  # the line is blocked
+    monkeypatch.setattr(chk, "via_path", lambda q_goal, slack=0.0: None)  # and every detour
+    monkeypatch.setattr(chk, "rrt_path", lambda q_goal, slack=0.0: rrts.append(1))  # and any RRT fails
+    per_tick = []
     for _ in range(chk.p.rrt_backoff_ticks + 2):
+        before = len(rrts)
         rep = chk.check(c, np.array([0]))
         assert rep.feasible is None and rep.rejected.get("path_blocked") == 1, rep.rejected
+        per_tick.append(len(rrts) - before)
     # one RRT, then the straight line only for rrt_backoff_ticks ticks, then an RRT again
-    assert rrt_allowed == [True] + [False] * chk.p.rrt_backoff_ticks + [True]
+    assert per_tick == [1] + [0] * chk.p.rrt_backoff_ticks + [1]
+
+
+def test_a_straight_line_candidate_behind_a_failing_rrt_is_chosen(shared_checker, monkeypatch):
+    """The cheapest candidate needs an RRT, which fails: the next one, with a straight line, wins
+    in the same tick (before, the failed RRT spent the tick and nothing was chosen)."""
+    chk = shared_checker
+    c = make_candidates(scene.grasp_poses()[:2], [0.9, 0.9], np.array([1, 2]), PlannerConfig().weights())
+    chk.forget()
+    chk.update(np.asarray(chk.kin.limits.q_home, float), np.zeros((0, 3)))
+    first = c.standoff[0]
+    order = np.arange(len(c))
+    rrts = []
+    real_straight = chk.straight_path
+
+    def straight(q_goal, slack=0.0):  # blocked for the cheapest candidate only
+        if np.allclose(chk.kin.fk(q_goal, "hand"), first, atol=2e-3):
+            return None
+        return real_straight(q_goal, slack)
+
+    monkeypatch.setattr(chk, "straight_path", straight)
+    monkeypatch.setattr(chk, "via_path", lambda q_goal, slack=0.0: None)
+    monkeypatch.setattr(chk, "rrt_path", lambda q_goal, slack=0.0: rrts.append(q_goal))
+    rep = chk.check(c, order)
+    assert len(rrts) == 1 and np.allclose(chk.kin.fk(rrts[0], "hand"), first, atol=2e-3)
+    assert rep.feasible is not None and rep.feasible.index != 0 and rep.feasible.path_kind == "straight"
+    assert rep.rejected.get("path_blocked") == 1
+    # and when the RRT succeeds, the cheaper candidate wins
+    chk.forget()
+    chk.update(np.asarray(chk.kin.limits.q_home, float), np.zeros((0, 3)))
+    monkeypatch.setattr(chk, "rrt_path", lambda q_goal, slack=0.0: np.stack([chk.q, q_goal]))
+    rep = chk.check(c, order)
+    assert rep.feasible is not None and rep.feasible.index == 0 and rep.feasible.path_kind == "rrt"
 
 
 def test_push_stops_short_of_a_hand_behind_the_object(shared_checker):

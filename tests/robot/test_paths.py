@@ -9,7 +9,7 @@ from common.robot.collision import SphereModel
 from common.robot.kinematics import PandaKinematics
 from common.robot.limits import Q_HOME
 from common.robot.paths import (StateChecker, cartesian_line, interpolate, plan_joint_path,
-                                rrt_connect, shortcut, straight_line_free)
+                                rrt_connect, shortcut, straight_line_free, via_point_path)
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +43,37 @@ def test_straight_line(spheres):
     assert not straight_line_free(Q_HOME, q1, lambda q: blocked(q))
     result = plan_joint_path(Q_HOME, q1, free)
     assert result.success and result.status == "straight" and result.path.shape == (2, 7)
+
+
+def test_via_point_path_detours_through_a_free_waypoint_and_refuses_when_none_is(spheres):
+    q0, q1 = Q_HOME.copy(), Q_HOME.copy()
+    q0[0], q1[0] = -1.0, 1.0
+    tcp_mid = spheres.kin.fk(Q_HOME, "tcp")[:3, 3]
+    checker = StateChecker(spheres, clouds=(_ball(tcp_mid, 0.05),), clearance=0.01)
+    assert not straight_line_free(q0, q1, checker)
+    over = Q_HOME.copy()
+    over[3] += 0.8  # elbow folded: the hand passes nearer the base, clear of the ball
+    assert checker(over)
+    blocked_mid = Q_HOME.copy()  # the ball's own configuration, and one more far off
+    far = Q_HOME + 2.0
+    path = via_point_path(q0, q1, np.stack([blocked_mid, far, over]), checker, step=0.02)
+    if path is None:  # the folded elbow is not a detour here: look for one among random waypoints
+        rng = np.random.default_rng(0)
+        path = via_point_path(q0, q1, Q_HOME + rng.normal(0, 0.6, (256, 7)), checker, step=0.02)
+    assert path is not None and path.shape == (3, 7)
+    np.testing.assert_allclose(path[[0, -1]], [q0, q1])
+    dense = np.concatenate([interpolate(a, b, 0.02) for a, b in zip(path[:-1], path[1:])])
+    assert np.all(checker.batch(dense))
+    # only blocked waypoints give no path
+    assert via_point_path(q0, q1, np.stack([blocked_mid]), checker, step=0.02) is None
+    # the shortest free detour wins
+    free = StateChecker(spheres)
+    near, farther = Q_HOME.copy(), Q_HOME.copy()
+    near[1] -= 0.2
+    farther[1] -= 0.6
+    path = via_point_path(q0, q1, np.stack([farther, near]), free, step=0.02)
+    np.testing.assert_allclose(path[1], near)
+    assert via_point_path(q0, q1, np.zeros((0, 7)), checker) is None
 
 
 def test_rrt_connect_goes_around_an_obstacle(spheres):
