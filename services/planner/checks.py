@@ -30,10 +30,10 @@ In cost order, the first candidate that passes every check is chosen:
      touch the hand points (`gripper_collision`).
   3. A collision-free joint path from the current configuration to the standoff, with
      ``path_clearance_m`` (3 cm) along it (or, when the arm is already nearer the hand than that, never
-     nearer than it is): the straight line first; when it is blocked, a detour through one
-     waypoint (`via_path`, all waypoints checked in one batch, a few ms; for at most
-     ``max_via_per_tick`` candidates a tick); RRT-Connect (`common.robot.paths`) only when
-     both are blocked. The RRT waits for the end of the tick: the checks go on down the cost
+     nearer than it is): the straight line first; when it is blocked, optionally a detour
+     through one waypoint (`via_path`, all waypoints checked in one batch, a few ms; for at most
+     ``max_via_per_tick`` candidates a tick, 0 by default: see its config entry); RRT-Connect
+     (`common.robot.paths`) only when both are blocked. The RRT waits for the end of the tick: the checks go on down the cost
      order for a candidate with a straight line, then the RRT runs for the cheaper candidates
      whose line was blocked (at most ``max_rrt_per_tick``, each within ``rrt_time_s``) and the
      first that gets a path wins; else the straight-line one does. So an RRT that fails, or a
@@ -47,8 +47,9 @@ In cost order, the first candidate that passes every check is chosen:
      behind, which HandoverSim's judge fails as hand contact). Checks 3 and 4 run line first,
      the cheaper one.
   5. (ours) No hand point lies where the pads close, at the grasp pose or at the end of the
-     push (the closing region grown by ``closing_clearance_m``, 1 cm): the fingers would pinch
-     the giver's thumb beside the object.
+     push (the closing region grown by ``closing_clearance_m``, 1 cm, and 5 mm more for a
+     grasp that was not the choice last tick): the fingers would pinch the giver's thumb
+     beside the object.
 - A candidate failing a check is skipped and counted in ``Selection.rejected`` by reason.
 """
 
@@ -77,7 +78,7 @@ class CheckParams:
     rrt_time_s: float = 0.05
     max_rrt_per_tick: int = 1
     via_waypoints: int = 64
-    max_via_per_tick: int = 4
+    max_via_per_tick: int = 0
     rrt_backoff_ticks: int = 5
     max_checked: int = 64
     ik_pos_tol_m: float = 1e-3
@@ -501,12 +502,20 @@ class RobotChecker:
         ``closing_clearance_m``): closing there would pinch the giver's thumb or fingers beside the
         object, which the open-gripper and line checks cannot see (seen: five of fifteen eval
         episodes ended in hand contact as the pads closed on a thumb). Two stray depth points
-        are tolerated, as in the push limit. ``slack``: the previous choice's hysteresis."""
+        are tolerated, as in the push limit.
+
+        The hysteresis runs the other way from the clearances': a new choice must keep
+        ``closing_clearance_m + clearance_hysteresis_m`` (1.5 cm), the grasp chosen last tick
+        (``slack`` = the hysteresis) keeps its place down to ``closing_clearance_m`` (1 cm), so
+        it is never kept below the safety level. A thumb beside the object, a few depth points
+        moving in and out of the margin frame by frame, otherwise picks a grasp on the one frame
+        it passes and drops it on the next (bench: switches while still 0.29 -> 0.17/s)."""
         from common.robot.gripper import points_in_closing_region
 
         if not len(self.hand):
             return False
-        inside = points_in_closing_region(grasp, self.hand, margin=max(0.0, self.p.closing_clearance_m - slack))
+        margin = self.p.closing_clearance_m + self.p.clearance_hysteresis_m - slack
+        inside = points_in_closing_region(grasp, self.hand, margin=max(0.0, margin))
         return int(np.count_nonzero(inside)) > 2
 
     def gripper_clear(self, grasp: np.ndarray) -> bool:
@@ -558,9 +567,10 @@ class RobotChecker:
         order, sl = order[~hit], sl[~hit]
         if not len(order):
             return order
-        inside = points_in_closing_region(cands.grasp[order], self.hand, margin=p.closing_clearance_m)
+        inside = points_in_closing_region(cands.grasp[order], self.hand,
+                                          margin=p.closing_clearance_m + p.clearance_hysteresis_m)
         pinch = np.count_nonzero(np.asarray(inside).reshape(len(order), -1), axis=1) > 2
-        for r in np.flatnonzero(pinch & (sl > 0)):  # the previous choice: its hysteresis, as below
+        for r in np.flatnonzero(pinch & (sl > 0)):  # the previous choice: its hysteresis
             pinch[r] = self.hand_between_fingers(cands.grasp[order[r]], sl[r])
         reject("hand_between_fingers", int(pinch.sum()))
         order, sl = order[~pinch], sl[~pinch]

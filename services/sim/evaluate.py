@@ -165,10 +165,23 @@ def run_suite(scenarios: list[str], trials: int, profile: dict[str, list[str]], 
                         continue
                     episodes.append(res.episode())
                     rtfs.append(res.rtf)
+                    print(f"[{label}] episode {k}/{total}: {outcome_line(episodes[-1])}", file=sys.stderr)
         finally:
             stack.close()
         lat_sim, lat_wall = stack.latency_sim_ms, stack.latency_wall_ms
     return summarise(episodes, float(np.mean(rtfs)) if rtfs else 0.0, lat_sim, lat_wall)
+
+
+def outcome_line(ep: dict) -> str:
+    """One episode's result as the progress log prints it: 'success in 3.9 s, 1 attempt' or
+    'failed (drop, timeout), 2 attempts'."""
+    n = int(ep.get("attempts") or 0)
+    tries = f"{n} attempt{'' if n == 1 else 's'}"
+    if ep.get("success"):
+        t = ep.get("time_s")
+        return f"success in {t:.1f} s, {tries}" if t is not None else f"success, {tries}"
+    flags = ", ".join(ep.get("flags") or []) or "no success"
+    return f"failed ({flags}), {tries}"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -186,6 +186,31 @@ def test_a_blocked_straight_line_gets_a_detour_through_one_waypoint(shared_check
     np.testing.assert_allclose(chk.via_path(q_goal), via)
 
 
+def test_the_closing_region_hysteresis_never_keeps_a_grasp_below_the_safety_level(shared_checker):
+    """A new choice needs closing_clearance_m + clearance_hysteresis_m (1.5 cm) between the
+    pads' swept volume and the hand; the grasp chosen last tick keeps its place down to
+    closing_clearance_m (1 cm), never below."""
+    from common.robot.gripper import closing_region
+
+    chk = shared_checker
+    p = chk.p
+    box = closing_region()
+    grasp = np.eye(4)
+    grasp[:3, 3] = [0.5, 0.0, 0.4]
+
+    def thumb_at(gap: float) -> np.ndarray:  # three points `gap` beside the pads' volume, along x
+        local = box.center + np.array([box.half_extents[0] + gap, 0.0, 0.0])
+        return (grasp[:3, 3] + local + np.array([[0, 0, 0], [0, 0.002, 0], [0, -0.002, 0]])).astype(np.float32)
+
+    kept = p.clearance_hysteresis_m
+    for gap, new_ok, kept_ok in [(0.5 * (p.closing_clearance_m + p.clearance_hysteresis_m) + 0.5 * p.closing_clearance_m, False, True),
+                                 (p.closing_clearance_m + p.clearance_hysteresis_m + 0.002, True, True),
+                                 (p.closing_clearance_m - 0.002, False, False)]:
+        chk.update(np.asarray(chk.kin.limits.q_home, float), thumb_at(gap))
+        assert chk.hand_between_fingers(grasp) is not new_ok, gap
+        assert chk.hand_between_fingers(grasp, kept) is not kept_ok, gap
+
+
 def test_a_failed_rrt_is_not_rerun_on_the_next_ticks(shared_checker, monkeypatch):
     chk = shared_checker
     c = make_candidates(scene.grasp_poses()[0][None], [0.9], None, PlannerConfig().weights())
