@@ -185,6 +185,7 @@ class Latched:
     score: float
     pushed: np.ndarray
     standoff: np.ndarray
+    grasp: np.ndarray  # (4, 4) the hand pose at closing, before the push
 
 
 @dataclass(frozen=True)
@@ -229,6 +230,8 @@ class Planner:
         self._last_status: tuple | None = None
         self._rrt_path: tuple[tuple[int, bool], np.ndarray] | None = None
         self._found: tuple[Selection, int] | None = None  # the last feasible choice and when
+        # grasps that closed on nothing: (grasp pose (4, 4) in base, giver's palm then, stamp)
+        self._failed: list[tuple[np.ndarray, np.ndarray, int]] = []
         self.held = False  # this tick approaches the last feasible choice, not a freshly checked one
         self._seq = 0
 
@@ -279,6 +282,10 @@ class Planner:
         if fresh["robot"] and vision_fresh and hand_visible and not busy and len(grasps.poses):
             self.checker.update(q, np.concatenate([subsample(hand, cfg.max_check_points), arm]))
             poses, scores, ids = self._smoothed_set(now_ns, grasps, clouds)
+            keep = ~self._near_failed(now_ns, poses, np.asarray(clouds.palm.position, dtype=np.float64))
+            if not keep.all():
+                self.metrics.count("skipped_failed_grasp", int((~keep).sum()))
+                poses, scores, ids = poses[keep], scores[keep], ids[keep]
             sel = select_grasp(poses, scores, self.prev_standoff, self.home_hand, self.weights, ids=ids,
                                prev_key=self.prev_key, checker=self.checker)
             if not sel.found:
@@ -299,6 +306,10 @@ class Planner:
 
         obs = self._observation(now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q)
         decision = self.task.tick(obs)
+        if decision.changed and decision.action == "recover" and self.latched is not None and clouds is not None:
+            self._failed.append((self.latched.grasp, np.asarray(clouds.palm.position, dtype=np.float64), now_ns))
+            # nor is it held or favoured as the previous choice (`_hold_choice`, switch_margin)
+            self.prev_key, self._found = None, None
         if decision.latch_grasp and sel is not None and sel.found and not self.held:
             pushed = sel.pushed
             if clouds is not None and sel.grasp is not None:
@@ -306,7 +317,7 @@ class Planner:
                                     cfg.push_backoff_max_m)
                 pushed = limit_push_at_palm(sel.grasp, pushed, np.asarray(clouds.palm.position),
                                             cfg.push_giver_palm_clearance_m)
-            self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, pushed, sel.standoff)
+            self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, pushed, sel.standoff, sel.grasp)
 
         command = self._command(now_ns, decision, sel, clouds, obstacles, np.concatenate([hand, arm]), T_hand)
         status = self._status(now_ns, decision, sel)
@@ -334,6 +345,32 @@ class Planner:
         old = self._found[0]
         self.metrics.count("held_choice")
         return replace(old, path=None, path_kind=HELD, rejected=dict(other.rejected))
+
+    def _near_failed(self, now_ns: int, poses: np.ndarray, palm: np.ndarray) -> np.ndarray:
+        """(N,) True for the grasps next to one that closed on nothing, which the next attempt skips.
+
+        The paper retries after a grasp closes on nothing; retrying the same grasp on a held
+        object that has not moved closes on nothing again (seen: one banana grasp tried 15
+        times in 30 s, its pads closing 6 cm short of the object every time). A failed grasp
+        is remembered for ``failed_grasp_memory_s`` while the giver's palm stays within
+        ``keep_missing_palm_m`` of where it was (past that the object has moved and the place
+        may be good again); a grasp whose position is within ``failed_grasp_radius_m`` of it and
+        whose approach axis is within ``failed_grasp_angle_deg`` is skipped, either way round
+        about its z (a flip closes the same fingers on the same place).
+        """
+        cfg = self.config
+        horizon = cfg.failed_grasp_memory_s * 1e9
+        self._failed = [f for f in self._failed if now_ns - f[2] <= horizon
+                        and float(np.linalg.norm(palm - f[1])) <= cfg.keep_missing_palm_m]
+        near = np.zeros(len(poses), dtype=bool)
+        if not self._failed or not len(poses):
+            return near
+        cos_max = np.cos(np.radians(cfg.failed_grasp_angle_deg))
+        for grasp, _, _ in self._failed:
+            close = np.linalg.norm(poses[:, :3, 3] - grasp[:3, 3], axis=1) <= cfg.failed_grasp_radius_m
+            aligned = poses[:, :3, 2] @ grasp[:3, 2] >= cos_max
+            near |= close & aligned
+        return near
 
     def _smoothed_set(self, now_ns: int, grasps: m.GraspSet, clouds: m.HandObjectClouds):
         """The grasp set as selection sees it: smoothed per grasp id, plus the remembered choice.

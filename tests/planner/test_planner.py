@@ -481,3 +481,41 @@ def test_the_forearm_behind_the_palm_is_an_obstacle(planner):
     assert out.command.obstacles is not None
     obs = np.asarray(out.command.obstacles)
     assert (obs[:, 0] > 0.74).sum() >= len(pts)  # the forearm went to control with the hand points
+
+
+def test_a_grasp_that_closed_on_nothing_is_not_tried_again_while_the_hand_stays(planner):
+    near = scene.grasp_poses()[:1]
+    far = near.copy()
+    far[0, :3, 3] += [0.0, 0.0, 0.05]  # another grasp 5 cm up the object
+    poses = np.concatenate([near, far])
+    cfg = planner.config
+    t = T0
+
+    def tick(q, width=0.08, grasped=False):
+        nonlocal t
+        out = planner.tick(t, scene.grasp_set(t, poses=poses), scene.clouds(t),
+                           scene.robot_state(t, q, planner.kin, width=width, grasped=grasped))
+        t += 66 * MS
+        return out
+
+    for _ in range(14):
+        out = tick(planner.q_home)
+    assert out.decision.action == "approach"
+    q_s = out.selection.q_standoff
+    out = tick(q_s)
+    assert out.decision.action == "grasp"
+    first = planner.latched.grasp.copy()
+    out = tick(q_s, width=0.0)  # the fingers closed on nothing
+    assert out.decision.action == "recover"
+    # back at the standoff, open: the next choice is not the grasp that just failed
+    chosen = []
+    for _ in range(10):
+        out = tick(q_s)
+        if out.selection is not None and out.selection.found:
+            chosen.append(out.selection.grasp[:3, 3].copy())
+    assert chosen, "no grasp chosen after the failure"
+    for p in chosen:
+        assert np.linalg.norm(p - first[:3, 3]) > cfg.failed_grasp_radius_m
+    assert planner.metrics.counters.get("skipped_failed_grasp", 0) >= 1
+    # once the giver's palm has moved (the object with it), the place may be tried again
+    assert not planner._near_failed(t, first[None], np.array([0.69, 0.0, 0.38]) + 0.1).any()
