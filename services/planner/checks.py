@@ -389,20 +389,6 @@ class RobotChecker:
             return None
         return np.asarray(res.q, dtype=np.float64).reshape(7)
 
-    def joint_path(self, q_goal: np.ndarray, rrt_left: int, slack: float = 0.0) -> tuple[np.ndarray | None, str]:
-        """Straight line first; RRT-Connect if blocked and allowed. (path, kind) or (None, reason).
-
-        The path keeps ``path_clearance_m`` from the hand, or, when the arm is already closer
-        than that (tracking a hand that came nearer), never gets closer than it is now.
-        """
-        path = self.straight_path(q_goal, slack)
-        if path is not None:
-            return path, "straight"
-        if rrt_left <= 0:
-            return None, "path_blocked"
-        path = self.rrt_path(q_goal, slack)
-        return (None, "path_blocked") if path is None else (path, "rrt")
-
     def _path_validity(self, slack: float) -> "_Validity":
         need = self.p.path_clearance_m - slack
         if len(self.hand):
@@ -410,7 +396,11 @@ class RobotChecker:
         return _Validity(self, need)
 
     def straight_path(self, q_goal: np.ndarray, slack: float = 0.0) -> np.ndarray | None:
-        """[q, q_goal] when the straight joint-space line keeps the path clearance, else None."""
+        """[q, q_goal] when the straight joint-space line keeps the path clearance, else None.
+
+        Every joint path (straight, detour, RRT) keeps ``path_clearance_m`` from the hand, or,
+        when the arm is already closer than that (tracking a hand that came nearer), never gets
+        closer than it is now (`_path_validity`)."""
         from common.robot import paths
 
         if paths.straight_line_free(self.q, q_goal, self._path_validity(slack), step=self.p.path_step_rad):

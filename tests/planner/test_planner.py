@@ -158,12 +158,12 @@ def test_blocked_straight_line_needs_rrt(shared_checker):
     rng = np.random.default_rng(3)
     wall = (Tm[:3, 3] + rng.normal(0, 0.02, (200, 3))).astype(np.float32)
     chk.update(q_home, wall)
-    straight, kind = chk.joint_path(q_s[0], rrt_left=0)
-    assert straight is None and kind == "path_blocked"
-    path, kind = chk.joint_path(q_s[0], rrt_left=1)
+    assert chk.straight_path(q_s[0]) is None
+    path = chk.rrt_path(q_s[0])
     if path is not None:  # RRT-Connect may or may not get around within its limit
-        assert kind == "rrt"
-        assert np.all(chk.valid(path, chk.p.path_clearance_m))
+        np.testing.assert_allclose(path[[0, -1]], [q_home, q_s[0]])
+        dense = np.concatenate([interpolate(a, b, chk.p.path_step_rad) for a, b in zip(path[:-1], path[1:])])
+        assert np.all(chk.valid(dense, chk.p.path_clearance_m))
 
 
 def test_a_blocked_straight_line_gets_a_detour_through_one_waypoint(shared_checker):
