@@ -29,17 +29,17 @@ In cost order, the first candidate that passes every check is chosen:
      from the table and is free of self-collision; the open gripper at the grasp pose does not
      touch the hand points (`gripper_collision`).
   3. A collision-free joint path from the current configuration to the standoff, with
-     ``path_clearance_m`` (3 cm) along it (or, when the arm is already nearer the hand than that, never
-     nearer than it is): the straight line first; when it is blocked, optionally a detour
-     through one waypoint (`via_path`, all waypoints checked in one batch, a few ms; for at most
-     ``max_via_per_tick`` candidates a tick, 0 by default: see its config entry); RRT-Connect
-     (`common.robot.paths`) only when both are blocked. The RRT waits for the end of the tick: the checks go on down the cost
-     order for a candidate with a straight line, then the RRT runs for the cheaper candidates
-     whose line was blocked (at most ``max_rrt_per_tick``, each within ``rrt_time_s``) and the
-     first that gets a path wins; else the straight-line one does. So an RRT that fails, or a
-     budget spent on one, no longer leaves a tick with a feasible grasp empty (bench:
-     feasible_found). A candidate whose RRT failed gets only the straight line for
-     ``rrt_backoff_ticks`` ticks.
+     ``path_clearance_m`` (3 cm) along it (or, when the arm is already nearer the hand than
+     that, never nearer than it is): the straight line first; when it is blocked, optionally a
+     detour through one waypoint (`via_path`: all waypoints checked in one batch, a few ms; for
+     at most ``max_via_per_tick`` candidates a tick, 0 by default, see its config entry);
+     RRT-Connect (`common.robot.paths`) only when both are blocked. The RRT waits for the end
+     of the tick: the checks go on down the cost order for a candidate with a straight line,
+     then the RRT runs for the cheaper candidates whose line was blocked (at most
+     ``max_rrt_per_tick``, each within ``rrt_time_s``) and the first that gets a path wins;
+     else the straight-line one does. So an RRT that fails, or a budget spent on one, no
+     longer leaves a tick with a feasible grasp empty (bench: feasible_found). A candidate
+     whose RRT failed gets only the straight line for ``rrt_backoff_ticks`` ticks.
   4. A collision-free Cartesian line from the standoff to the grasp, walked at ``line_step_m``
      spacing, keeping the smaller ``line_clearance_m`` (1.5 cm) from the hand; then the push
      beyond the grasp, as far as ``push_m`` while it keeps that clearance (ours: a full 5 cm
