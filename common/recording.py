@@ -338,14 +338,19 @@ def record_main(argv: list[str] | None = None) -> int:
         rec = Recorder(args.output, bus, args.keys, flush_s=args.flush)
         print(f"recording {bus.keys.all() if not args.keys else args.keys} -> {args.output} (Ctrl-C to stop)",
               file=sys.stderr)
+        from common.launch import LiveLine
+
+        line = LiveLine(sys.stderr)  # rewritten in place on a terminal; a line per 10 s into a log
         t0 = time.monotonic()
         while not stop.wait(1.0):
-            if args.duration and time.monotonic() - t0 >= args.duration:
+            elapsed = time.monotonic() - t0
+            if args.duration and elapsed >= args.duration:
                 break
-            print(f"\r{rec.written} messages, {len(rec.counts)} keys, {rec.dropped} dropped",
-                  end="", file=sys.stderr, flush=True)
+            line.show(f"{rec.written} messages, {len(rec.counts)} keys, {rec.dropped} dropped",
+                      key=str(int(elapsed // 10)))
         rec.close()
-        print(f"\nwrote {rec.written} messages to {args.output} ({rec.dropped} dropped)", file=sys.stderr)
+        line.end()
+        print(f"wrote {rec.written} messages to {args.output} ({rec.dropped} dropped)", file=sys.stderr)
     return 0
 
 
