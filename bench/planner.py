@@ -495,9 +495,9 @@ def oracle_feasible(planner: Planner, grasps: m.GraspSet, clouds: m.HandObjectCl
     p = CheckParams(**{**cfg.checks.model_dump(), "max_checked": 10_000, "max_rrt_per_tick": 10_000,
                        "rrt_time_s": 0.2, "tick_budget_s": 1e9, "ik_iters": 100})
     chk = RobotChecker(p, kin=planner.kin, spheres=planner.checker.spheres)
-    from services.planner.planner import subsample
+    from services.planner.planner import check_points
 
-    chk.update(q, subsample(np.asarray(clouds.hand_points), cfg.max_check_points))
+    chk.update(q, check_points(clouds, cfg))  # the hand and the forearm, as the planner sees them
     w = planner.weights
     cands = make_candidates(np.asarray(grasps.poses), np.asarray(grasps.scores), np.asarray(grasps.ids), w)
     order = np.argsort(grasp_cost(cands.standoff, cands.score, None, planner.home_hand, w))

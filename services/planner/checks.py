@@ -619,6 +619,9 @@ class RobotChecker:
             straight-line candidate, or None)."""
             self._trim_seeds()
             for i, q_s, line, pushed in deferred:
+                if time.perf_counter() > t_end:  # no RRT starts past the tick's budget
+                    reject("time_budget")
+                    break
                 path = self.rrt_path(q_s, slack[i])
                 if path is not None:
                     return CheckReport(Feasible(i, q_s, path, "rrt", line, pushed), n_ik_ok, checked, rejected)

@@ -75,6 +75,21 @@ def _push_to(grasp: np.ndarray, pushed: np.ndarray, d: float) -> np.ndarray:
     return out
 
 
+def giver_arm_points(clouds: m.HandObjectClouds, cfg: PlannerConfig) -> np.ndarray:
+    """The forearm cylinder (`forearm_points`) behind this frame's palm, or none when it is off."""
+    if cfg.forearm_radius_m <= 0:
+        return np.zeros((0, 3), np.float32)
+    return forearm_points(pose_to_matrix(clouds.palm), cfg.forearm_from_m, cfg.forearm_to_m, cfg.forearm_radius_m)
+
+
+def check_points(clouds: m.HandObjectClouds, cfg: PlannerConfig, arm: np.ndarray | None = None) -> np.ndarray:
+    """What the candidate checks keep their clearances from: the hand points (downsampled to
+    ``max_check_points``) and the giver's forearm. One function, so that every user of the checks
+    (the planner, the benchmark's feasibility oracle) sees the same giver."""
+    arm = giver_arm_points(clouds, cfg) if arm is None else arm
+    return np.concatenate([subsample(np.asarray(clouds.hand_points), cfg.max_check_points), arm])
+
+
 def forearm_points(palm: np.ndarray, from_m: float, to_m: float, radius_m: float, step_m: float = 0.02,
                    per_ring: int = 8) -> np.ndarray:
     """(N, 3) float32 points on a cylinder standing in for the giver's forearm, from the palm pose.
@@ -268,9 +283,7 @@ class Planner:
         vision_fresh = fresh["clouds"] and fresh["grasps"]
         hand = np.zeros((0, 3), np.float32) if clouds is None else np.asarray(clouds.hand_points)
         hand_visible = clouds is not None and len(hand) >= cfg.min_hand_points
-        arm = np.zeros((0, 3), np.float32)
-        if hand_visible and cfg.forearm_radius_m > 0:
-            arm = forearm_points(pose_to_matrix(clouds.palm), cfg.forearm_from_m, cfg.forearm_to_m, cfg.forearm_radius_m)
+        arm = giver_arm_points(clouds, cfg) if hand_visible else np.zeros((0, 3), np.float32)
         obstacles = np.concatenate([subsample(hand, cfg.max_obstacle_points).astype(np.float32, copy=False), arm])
 
         q = None if state is None else np.asarray(state.q, dtype=np.float64)
@@ -280,7 +293,7 @@ class Planner:
         # grasp selection: only on fresh inputs, and not while a grasp is being executed
         sel: Selection | None = None
         if fresh["robot"] and vision_fresh and hand_visible and not busy and len(grasps.poses):
-            self.checker.update(q, np.concatenate([subsample(hand, cfg.max_check_points), arm]))
+            self.checker.update(q, check_points(clouds, cfg, arm))
             poses, scores, ids = self._smoothed_set(now_ns, grasps, clouds)
             keep = ~self._near_failed(now_ns, poses, np.asarray(clouds.palm.position, dtype=np.float64))
             if not keep.all():
