@@ -65,6 +65,7 @@ from services.planner.select import Candidates, CheckReport, Feasible
 
 IKMode = Literal["batched", "paper"]
 
+
 @dataclass(frozen=True)
 class CheckParams:
     standoff_clearance_m: float = 0.05

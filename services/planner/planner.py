@@ -243,7 +243,8 @@ class Planner:
         self.selection: Selection | None = None
         self.latched: Latched | None = None
         self._last_status: tuple | None = None
-        self._rrt_path: tuple[tuple[int, bool], np.ndarray] | None = None
+        # the joint path control follows while the straight line is blocked (a detour or an RRT): (key, path)
+        self._follow: tuple[tuple[int, bool], np.ndarray] | None = None
         self._found: tuple[Selection, int] | None = None  # the last feasible choice and when
         # grasps that closed on nothing: (grasp pose (4, 4) in base, giver's palm then, stamp)
         self._failed: list[tuple[np.ndarray, np.ndarray, int]] = []
@@ -464,16 +465,16 @@ class Planner:
         mode, target, retreat, path, grasp_id = intent.mode, None, None, None, None
         if intent.target == "standoff" and sel is not None and sel.found:
             target, grasp_id = sel.standoff, sel.grasp_id
-            if sel.path_kind == HELD and self._rrt_path is not None and self._rrt_path[0] == sel.key:
-                mode, path = "follow_path", self._rrt_path[1]  # keep following the checked path
+            if sel.path_kind == HELD and self._follow is not None and self._follow[0] == sel.key:
+                mode, path = "follow_path", self._follow[1]  # keep following the checked path
             elif sel.path_kind in ("via", "rrt"):
                 # the straight line is blocked: follow the checked path, the same one every tick
                 # while it stays blocked, so control is not handed a new random path each time
-                if self._rrt_path is None or self._rrt_path[0] != sel.key:
-                    self._rrt_path = (sel.key, sel.path)
-                mode, path = "follow_path", self._rrt_path[1]
+                if self._follow is None or self._follow[0] != sel.key:
+                    self._follow = (sel.key, sel.path)
+                mode, path = "follow_path", self._follow[1]
             else:
-                self._rrt_path = None
+                self._follow = None
         elif intent.target == "grasp" and self.latched is not None:
             target, retreat, grasp_id = self.latched.pushed, self.latched.standoff, self.latched.grasp_id
         elif intent.target == "retreat" and self.latched is not None:
