@@ -71,6 +71,10 @@ class NetConfig(BaseModel):
     )
     union_finger_radius_m: float = Field(default=0.015, gt=0.0, description="skeleton radius of the union (tighter than the fallback's)")
     union_palm_radius_m: float = Field(default=0.035, gt=0.0)
+    gate_radius_m: float = Field(
+        default=0.07, ge=0.0,
+        description="the net's hand pixels count only within this of the skeleton (0 = no gate): it calls skin-coloured objects hand")
+    gate_arm_margin_m: float = Field(default=0.01, ge=0.0, description="the gate's forearm cone is this much wider than depth_seg's")
 
 
 class ColorConfig(BaseModel):
@@ -91,7 +95,10 @@ class DepthSegConfig(BaseModel):
     finger_radius_m: float = Field(default=0.045, gt=0.0, description="half a hand's width")
     palm_radius_m: float = Field(default=0.06, gt=0.0)
     forearm_m: float = Field(default=0.25, ge=0.0, description="extend the wrist-palm axis this far back (the forearm)")
-    forearm_radius_m: float = Field(default=0.09, gt=0.0, description="the forearm in a sleeve is thicker than a finger")
+    forearm_wrist_radius_m: float = Field(
+        default=0.05, gt=0.0, description="the forearm cone's radius at the wrist (the sim's sleeved forearm: 4 cm)")
+    forearm_radius_m: float = Field(
+        default=0.12, gt=0.0, description="its radius forearm_m back: the extrapolated axis wobbles with tracker noise")
 
 
 class MatchConfig(BaseModel):

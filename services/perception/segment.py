@@ -64,45 +64,63 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
     return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
 
 
-def skeleton_distance(points: np.ndarray, kp: dict[str, np.ndarray], forearm_m: float,
-                      forearm_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Distances of (..., 3) points to the palm and to the finger/forearm segments of the skeleton.
-
-    The forearm segment's distance is divided by ``forearm_scale`` (a thicker limb, often in a
-    sleeve: one radius test then serves fingers and forearm)."""
+def skeleton_distance(points: np.ndarray, kp: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Distances of (..., 3) points to the palm and to the finger segments of the skeleton."""
     palm = np.asarray(kp["palm"], dtype=np.float32)
     d_palm = np.linalg.norm(points - palm, axis=-1)
     d_seg = np.full(points.shape[:-1], np.inf, dtype=np.float32)
     for a, b in SKELETON:
         if a in kp and b in kp:
             d_seg = np.minimum(d_seg, _segment_distance(points, np.asarray(kp[a], np.float32), np.asarray(kp[b], np.float32)))
-    if "wrist" in kp and forearm_m > 0:
-        w = np.asarray(kp["wrist"], np.float32)
-        axis = w - palm
-        n = float(np.linalg.norm(axis))
-        if n > 1e-6:
-            elbow = w + axis / n * forearm_m
-            d_seg = np.minimum(d_seg, _segment_distance(points, w, elbow) / forearm_scale)
     return d_palm, d_seg
 
 
+def in_forearm(points: np.ndarray, kp: dict[str, np.ndarray], length_m: float, wrist_radius_m: float,
+               far_radius_m: float) -> np.ndarray:
+    """(...,) bool: points inside the forearm, a truncated cone from the wrist back along the
+    palm-to-wrist axis for ``length_m``, its radius growing from ``wrist_radius_m`` to
+    ``far_radius_m`` (the tracker gives no elbow: the axis is extrapolated from two noisy
+    keypoints, so its error grows with the distance from the wrist).
+
+    The cone is cut flat at the wrist, with no rounded cap: the object is held in front of the
+    wrist, and a ball there as wide as a sleeve took a third of a cereal box's points (seen in
+    the sim); the hand in front of the wrist is the palm's and fingers' business."""
+    out = np.zeros(points.shape[:-1], dtype=bool)
+    if "wrist" not in kp or length_m <= 0:
+        return out
+    w = np.asarray(kp["wrist"], np.float32)
+    axis = w - np.asarray(kp["palm"], np.float32)
+    n = float(np.linalg.norm(axis))
+    if n < 1e-6:
+        return out
+    axis = axis / n
+    rel = points - w
+    t = rel @ axis
+    radial = np.linalg.norm(rel - t[..., None] * axis, axis=-1)
+    radius = wrist_radius_m + (far_radius_m - wrist_radius_m) * np.clip(t / length_m, 0.0, 1.0)
+    return (t >= 0.0) & (t <= length_m) & (radial <= radius)
+
+
 class DepthSegmenter(Segmenter):
-    """Fallback: hand = within ``finger_radius_m`` of the skeleton or ``palm_radius_m`` of the palm."""
+    """Fallback: hand = within ``finger_radius_m`` of the finger segments, ``palm_radius_m`` of
+    the palm, or inside the forearm cone (`in_forearm`)."""
 
     name = "depth"
 
     def __init__(self, finger_radius_m: float = 0.045, palm_radius_m: float = 0.06, forearm_m: float = 0.25,
-                 forearm_radius_m: float = 0.09) -> None:
+                 forearm_wrist_radius_m: float = 0.05, forearm_radius_m: float = 0.12) -> None:
         self.finger_radius_m = finger_radius_m
         self.palm_radius_m = palm_radius_m
         self.forearm_m = forearm_m
-        self.forearm_scale = forearm_radius_m / finger_radius_m
+        self.forearm_wrist_radius_m = forearm_wrist_radius_m
+        self.forearm_radius_m = forearm_radius_m
 
     def mask(self, inp: SegInput) -> np.ndarray:
         rows, cols, pts = _valid_points(inp)
-        d_palm, d_seg = skeleton_distance(pts, inp.keypoints, self.forearm_m, self.forearm_scale)
+        d_palm, d_seg = skeleton_distance(pts, inp.keypoints)
+        arm = in_forearm(pts, inp.keypoints, self.forearm_m, self.forearm_wrist_radius_m, self.forearm_radius_m)
         out = np.zeros(inp.depth_m.shape, dtype=bool)
-        out[rows, cols] = (d_palm <= self.palm_radius_m) | (d_seg <= self.finger_radius_m)
+        out[rows, cols] = (d_palm <= self.palm_radius_m) | (d_seg <= self.finger_radius_m) | arm
         return out
 
 
@@ -122,9 +140,10 @@ class ColorSegmenter(Segmenter):
         skin = cv2.inRange(ycc, self.lo, self.hi) > 0
         skin = cv2.morphologyEx(skin.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
         rows, cols, pts = _valid_points(inp)
-        d_palm, d_seg = skeleton_distance(pts, inp.keypoints, self.forearm_m)
+        d_palm, d_seg = skeleton_distance(pts, inp.keypoints)
+        arm = in_forearm(pts, inp.keypoints, self.forearm_m, self.near_m, self.near_m)
         near = np.zeros(inp.depth_m.shape, dtype=bool)
-        near[rows, cols] = np.minimum(d_palm, d_seg) <= self.near_m
+        near[rows, cols] = (np.minimum(d_palm, d_seg) <= self.near_m) | arm
         return skin & near
 
 
@@ -170,14 +189,21 @@ class UnionSegmenter(Segmenter):
     """Hand where either segmenter says hand: the net's mask widened by the skeleton capsules.
 
     A point wrongly called object is one the robot may try to grasp (a finger); a point wrongly
-    called hand only costs grasp candidates. The union trades the second for the first."""
+    called hand only costs grasp candidates. The union trades the second for the first.
 
-    def __init__(self, first: Segmenter, second: Segmenter) -> None:
-        self.first, self.second = first, second
-        self.name = f"{first.name}+{second.name}"
+    ``gate`` (optional): the first segmenter's hand pixels count only inside the gate's mask
+    (a `DepthSegmenter` with wide radii). The net, trained on bare hands, calls skin-coloured
+    object surfaces hand (a cereal box's edge); the hand is never far from its skeleton."""
+
+    def __init__(self, first: Segmenter, second: Segmenter, gate: Segmenter | None = None) -> None:
+        self.first, self.second, self.gate = first, second, gate
+        self.name = f"{first.name}+{second.name}" + ("(gated)" if gate is not None else "")
 
     def mask(self, inp: SegInput) -> np.ndarray:
-        return self.first.mask(inp) | self.second.mask(inp)
+        first = self.first.mask(inp)
+        if self.gate is not None:
+            first &= self.gate.mask(inp)
+        return first | self.second.mask(inp)
 
 
 def make_segmenter(cfg) -> Segmenter:
@@ -186,13 +212,19 @@ def make_segmenter(cfg) -> Segmenter:
     if kind == "auto":
         kind = "net" if Path(cfg.net.checkpoint).is_file() else "depth"
     d = cfg.depth_seg
-    depth = DepthSegmenter(d.finger_radius_m, d.palm_radius_m, d.forearm_m, d.forearm_radius_m)
+    depth = DepthSegmenter(d.finger_radius_m, d.palm_radius_m, d.forearm_m, d.forearm_wrist_radius_m,
+                           d.forearm_radius_m)
     if kind == "net":
         net = NetSegmenter(cfg.net.checkpoint, cfg.net.device, cfg.net.threshold, cfg.net.threads)
         if not cfg.net.union_skeleton:
             return net
-        return UnionSegmenter(net, DepthSegmenter(cfg.net.union_finger_radius_m, cfg.net.union_palm_radius_m,
-                                                  d.forearm_m, d.forearm_radius_m))
+        n = cfg.net
+        gate = None
+        if n.gate_radius_m > 0:
+            gate = DepthSegmenter(n.gate_radius_m, n.gate_radius_m, d.forearm_m,
+                                  d.forearm_wrist_radius_m + n.gate_arm_margin_m, d.forearm_radius_m + n.gate_arm_margin_m)
+        return UnionSegmenter(net, DepthSegmenter(n.union_finger_radius_m, n.union_palm_radius_m,
+                                                  d.forearm_m, d.forearm_wrist_radius_m, d.forearm_radius_m), gate)
     if kind == "depth":
         return depth
     if kind == "color":

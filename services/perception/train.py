@@ -71,9 +71,15 @@ def _paste_distractors(rng: np.random.Generator, img: np.ndarray, mask: np.ndarr
             pts = np.array(c) + rng.integers(-a, a + 1, (int(rng.integers(3, 6)), 2))
             cv2.fillPoly(layer, [pts.astype(np.int32)], 1)
     on = layer > 0
-    colour = rng.integers(0, 256, 3)
+    colour = rng.integers(0, 256, 3).astype(np.float64)
+    # lit like a solid: a brightness ramp across the shape (a held bottle is bright on one side,
+    # dark on the other), so flat colour is not the cue that tells it from a hand
+    yy, xx = np.mgrid[0:h, 0:w]
+    d = rng.normal(size=2)
+    ramp = ((xx - c[0]) * d[0] + (yy - c[1]) * d[1]) / (np.hypot(*d) * max(a, 1))
+    light = np.clip(1.0 + rng.uniform(0.2, 0.6) * ramp, 0.3, 1.5)[..., None]
     shade = rng.normal(0, 12, (h, w, 1))
-    img[on] = np.clip(colour + shade[on], 0, 255)
+    img[on] = np.clip(colour * light[on] + shade[on], 0, 255)
     mask[on] = 0
 
 

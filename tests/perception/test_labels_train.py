@@ -78,3 +78,21 @@ def test_checkpoint_errors_say_what_to_do(tmp_path):
         load_checkpoint(tmp_path / "junk.pt")
     save_checkpoint(tmp_path / "ok.pt", HandSegNet("light"), 160, {})
     assert load_checkpoint(tmp_path / "ok.pt")[1]["input_size"] == 160
+
+
+def test_pasted_distractors_are_not_hand_and_shaded_like_a_solid():
+    from services.perception.train import _paste_distractors
+
+    rng = np.random.default_rng(3)
+    ramps = 0
+    for _ in range(20):
+        img = np.full((160, 160, 3), 128, np.uint8)
+        mask = np.ones((160, 160), np.uint8)
+        _paste_distractors(rng, img, mask)
+        changed = (img != 128).any(axis=-1)
+        pasted = mask == 0
+        assert pasted.any() and not (changed & ~pasted).any()  # only the pasted pixels change
+        # and they are marked not-hand; a ramp of brightness across them, not one flat colour
+        v = img[pasted].astype(float).mean(axis=1)
+        ramps += np.percentile(v, 90) - np.percentile(v, 10) > 40
+    assert ramps >= 8

@@ -226,3 +226,44 @@ def test_points_below_the_table_top_are_dropped_and_union_widens_the_hand():
     res = Extractor(union, CropConfig(voxel_m=0.0)).process(frame, body)
     rows, cols = res.roi.to_image(res.pixels).T
     assert res.is_hand[lab[rows, cols] == syn.HAND].mean() > 0.95
+
+
+def test_the_forearm_cone_starts_flat_at_the_wrist_and_widens_back_along_the_arm():
+    from services.perception.segment import in_forearm
+
+    # palm 6 cm in front of the wrist along +x: the forearm runs back along -x
+    kp = {"palm": np.array([0.06, 0.0, 0.5]), "wrist": np.array([0.0, 0.0, 0.5])}
+    pts = np.array([
+        [-0.01, 0.045, 0.5],  # just behind the wrist, 4.5 cm off the axis: inside (5 cm there)
+        [0.01, 0.02, 0.5],    # 1 cm in front of the wrist: the held object's side, never forearm
+        [-0.20, 0.08, 0.5],   # 20 cm back, 8 cm off: the cone has widened to 8.2 cm
+        [-0.02, 0.08, 0.5],   # 2 cm back, 8 cm off: too far out so near the wrist
+        [-0.30, 0.0, 0.5],    # past the cone's length
+    ])
+    got = in_forearm(pts, kp, 0.25, 0.05, 0.09)
+    assert got.tolist() == [True, False, True, False, False]
+    assert not in_forearm(pts, {"palm": kp["palm"]}, 0.25, 0.05, 0.09).any()
+
+
+def test_the_gate_keeps_a_net_calling_everything_hand_from_taking_the_far_object():
+    from services.perception.segment import UnionSegmenter
+
+    class Everything(Segmenter):
+        name = "everything"
+
+        def mask(self, inp):
+            return np.ones(inp.depth_m.shape, bool)
+
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene)
+    tight = DepthSegmenter(0.015, 0.035)
+    ungated = Extractor(UnionSegmenter(Everything(), tight), CropConfig(voxel_m=0.0)).process(frame, body)
+    gated = Extractor(UnionSegmenter(Everything(), tight, gate=DepthSegmenter(0.07, 0.07)),
+                      CropConfig(voxel_m=0.0)).process(frame, body)
+    rows, cols = gated.roi.to_image(gated.pixels).T
+    t = lab[rows, cols]
+    assert ungated.reason == "no_object_points"
+    # every hand point stays hand (the gate only takes pixels away from the net) ...
+    assert gated.is_hand[t == syn.HAND].mean() > 0.97
+    # ... and the object beyond the gate's 7 cm is object again
+    assert gated.reason is None and len(gated.object_points) > 100
