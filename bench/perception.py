@@ -5,12 +5,14 @@ without the zenoh transport, which bench/bus.py measures).
     .venv/bin/python bench/perception.py                         # synthetic frames (no sim needed)
     .venv/bin/python bench/perception.py --recording a.mcap b.mcap   # held-out sim episodes recorded with --truth
 
-Prints one JSON object. Per segmenter (the light and ResNet-50 FCNs, the light one OR'd with the
-skeleton capsules (the service default), and the non-learned depth fallback): ``hand_iou`` (hand points, crop-level), ``hand_as_object`` (share of true hand points
-labelled object), ``object_kept`` (share of true object points published as object),
-``fps_360p`` / ``fps_720p`` and ``p50_ms`` (360p). A network without a trained checkpoint is
-timed with random weights and its quality fields are null. Top-level fields repeat the
-service's default segmenter (the light net when its checkpoint exists, else the fallback).
+Prints one JSON object. Per segmenter (the light and ResNet-50 FCNs; the light one, gated to
+the skeleton's neighbourhood, OR'd with the skeleton capsules: the service default, also shown
+ungated; and the non-learned depth fallback): ``hand_iou`` (hand points, crop-level),
+``hand_as_object`` (share of true hand points labelled object), ``object_kept`` (share of true
+object points published as object), ``fps_360p`` / ``fps_720p`` and ``p50_ms`` (360p). A network
+without a trained checkpoint is timed with random weights and its quality fields are null.
+Top-level fields repeat the service's default segmenter (the light net when its checkpoint
+exists, else the fallback).
 """
 
 from __future__ import annotations
@@ -32,9 +34,9 @@ from common import codec  # noqa: E402
 from common import messages as m  # noqa: E402
 from common.geometry import matrix_to_pose  # noqa: E402
 from services.perception import synthetic as syn  # noqa: E402
-from services.perception.config import DEFAULT_MODEL, CropConfig, NetConfig  # noqa: E402
+from services.perception.config import DEFAULT_MODEL, CropConfig, NetConfig, PerceptionConfig  # noqa: E402
 from services.perception.pipeline import Extractor  # noqa: E402
-from services.perception.segment import DepthSegmenter, NetSegmenter, UnionSegmenter  # noqa: E402
+from services.perception.segment import DepthSegmenter, NetSegmenter, UnionSegmenter, make_segmenter  # noqa: E402
 
 HAND, OBJECT, ROBOT = 1, 2, 3
 
@@ -160,9 +162,11 @@ def main(argv: list[str] | None = None) -> int:
             path = tmp / f"{arch}_random.pt"
             save_checkpoint(path, HandSegNet(arch), 160, {"note": "random weights, timing only"})
         segmenters[arch] = (NetSegmenter(path, "cpu", threads=args.threads), trained)
-        if arch == "light":  # the service's default: the net's mask OR the skeleton capsules
+        if arch == "light":  # the service's default: the net's mask, gated, OR the skeleton capsules
             nc = NetConfig()
-            segmenters["light+skeleton"] = (UnionSegmenter(segmenters[arch][0], DepthSegmenter(
+            segmenters["light+skeleton"] = (make_segmenter(PerceptionConfig(net=NetConfig(checkpoint=path, device="cpu",
+                                                                                        threads=args.threads))), trained)
+            segmenters["light+skeleton(ungated)"] = (UnionSegmenter(segmenters[arch][0], DepthSegmenter(
                 nc.union_finger_radius_m, nc.union_palm_radius_m)), trained)
             for radii in args.union:  # candidate radii for the service's union (config net.union_*)
                 f, p = (float(x) for x in radii.split(","))

@@ -40,6 +40,13 @@ class CropConfig(BaseModel):
         default=0.015, ge=0.0,
         description="the tracked thumb and hand tips join the hand cloud as spheres of points of this radius: a "
                     "fingertip behind the object is unseen by the camera, yet the fingers close on it (0 = off)")
+    fingertip_smoothing: float = Field(
+        default=0.3, ge=0.0, le=1.0,
+        description="weight of a new frame in the running average of the tips' offset from the palm (the tracker's "
+                    "noisiest keypoints; 1 or 0 = no smoothing)")
+    fingertip_reset_m: float = Field(
+        default=0.06, gt=0.0,
+        description="a tip or the palm this far from its average is left out; 3 such frames in a row start it over (the grip or the hand moved)")
     min_z_base_m: float | None = Field(
         default=0.02,
         description="drop points below this height in base: the table the robot stands on (base z = 0 at its top); None keeps all",

@@ -134,8 +134,64 @@ def body_keypoints(body: m.BodyFrame, min_conf: float) -> dict[str, np.ndarray] 
     return kp
 
 
+TIPS = ("thumb", "hand_tip")
+
+
+class TipFilter:
+    """Running average of the tracked fingertips (thumb, hand tip) over frames.
+
+    The tips are the tracker's noisiest keypoints (the sim's: 15 mm per axis, about 26 mm in
+    all), and one frame's tip can put the fingertip sphere beside the real thumb (seen: a pad
+    closed on a thumb 13 mm beside its edge, hidden from the camera behind the object). While
+    the giver holds the grip, a tip stays where it is relative to the palm: the palm's position
+    and each tip's offset from it are averaged (exponentially, weight ``alpha`` for the new
+    frame). The frame's shared error (all keypoints shifted together) cancels in the offset. A
+    palm or offset farther than ``reset_m`` from its average is left out of it; ``reset_frames``
+    such frames in a row (the hand or the grip moved), a tip appearing or vanishing, or a gap
+    over ``max_gap_ns`` starts the average over from the current frame."""
+
+    def __init__(self, alpha: float, reset_m: float = 0.06, reset_frames: int = 3,
+                 max_gap_ns: int = 300_000_000) -> None:
+        self.alpha = float(alpha)
+        self.reset_m = float(reset_m)
+        self.reset_frames = int(reset_frames)
+        self.max_gap_ns = int(max_gap_ns)
+        self.reset()
+
+    def reset(self) -> None:
+        self.palm: np.ndarray | None = None
+        self.offsets: dict[str, np.ndarray] = {}
+        self.stamp_ns: int | None = None
+        self.outliers = 0
+
+    def update(self, kp: dict[str, np.ndarray], stamp_ns: int) -> dict[str, np.ndarray]:
+        """The smoothed tips (camera frame) of this frame's keypoints."""
+        palm = np.asarray(kp["palm"], float)
+        tips = {k: np.asarray(kp[k], float) - palm for k in TIPS if k in kp}
+        a = self.alpha
+        fresh = (self.palm is None or self.stamp_ns is None or not 0 <= stamp_ns - self.stamp_ns <= self.max_gap_ns
+                 or set(tips) != set(self.offsets) or not 0.0 < a < 1.0)
+        self.stamp_ns = stamp_ns
+        if not fresh:
+            outlier = (np.linalg.norm(palm - self.palm) > self.reset_m
+                       or any(np.linalg.norm(v - self.offsets[k]) > self.reset_m for k, v in tips.items()))
+            self.outliers = self.outliers + 1 if outlier else 0
+            fresh = self.outliers >= self.reset_frames
+            if outlier and not fresh:
+                return {k: self.palm + v for k, v in self.offsets.items()}
+        if fresh:
+            self.palm, self.offsets, self.outliers = palm, tips, 0
+        else:
+            self.palm = a * palm + (1.0 - a) * self.palm
+            self.offsets = {k: a * v + (1.0 - a) * self.offsets[k] for k, v in tips.items()}
+        return {k: self.palm + v for k, v in self.offsets.items()}
+
+
 class Extractor:
-    """Per-frame hand/object cloud extraction with a chosen segmenter and optional self-filter."""
+    """Per-frame hand/object cloud extraction with a chosen segmenter and optional self-filter.
+
+    ``tip_filter``: smooths the fingertips over frames (state across frames: one Extractor per
+    camera stream)."""
 
     def __init__(
         self,
@@ -143,11 +199,13 @@ class Extractor:
         crop: CropConfig | None = None,
         self_filter: SelfFilterConfig | None = None,
         robot_distance: RobotDistance | None = None,
+        tip_filter: TipFilter | None = None,
     ) -> None:
         self.segmenter = segmenter
         self.crop = crop or CropConfig()
         self.self_filter = self_filter or SelfFilterConfig()
         self.robot_distance = robot_distance
+        self.tip_filter = tip_filter
 
     def process(self, frame: m.RgbdFrame, body: m.BodyFrame | None, robot_q: np.ndarray | None = None) -> CloudResult:
         t0 = time.perf_counter()
@@ -194,7 +252,8 @@ class Extractor:
             n_robot = int((robot & keep).sum())
             keep &= ~robot
         hand = voxel_downsample(pts[is_hand & keep], c.voxel_m)
-        tips = [kp[k] for k in ("thumb", "hand_tip") if k in kp]
+        smoothed = self.tip_filter.update(kp, frame.header.stamp_ns) if self.tip_filter is not None else kp
+        tips = [smoothed[k] for k in TIPS if k in smoothed]
         if c.fingertip_radius_m > 0 and tips:
             # a fingertip wrapped round the far side of the object is hidden from the camera
             # (seen: the pads closing on the giver's thumb); the tracker still sees it

@@ -27,7 +27,7 @@ from common.geometry import matrix_to_pose
 from common.service import Service, run_service
 from services.perception import drivers
 from services.perception.config import PerceptionConfig
-from services.perception.pipeline import BodyMatcher, Extractor, sphere_robot_distance
+from services.perception.pipeline import BodyMatcher, Extractor, TipFilter, sphere_robot_distance
 from services.perception.segment import make_segmenter
 
 log = logging.getLogger(__name__)
@@ -52,7 +52,8 @@ class PerceptionService(Service):
         self.segmenter = make_segmenter(cfg)
         log.info("segmenter: %s", self.segmenter.name)
         dist = robot_distance_model() if cfg.self_filter.enabled else None
-        self.extractor = Extractor(self.segmenter, cfg.crop, cfg.self_filter, dist)
+        tips = TipFilter(cfg.crop.fingertip_smoothing, cfg.crop.fingertip_reset_m)
+        self.extractor = Extractor(self.segmenter, cfg.crop, cfg.self_filter, dist, tips)
         ms = 1_000_000
         self.matcher = BodyMatcher(int(cfg.match.max_dt_ms * ms), int(cfg.match.wait_ms * ms), cfg.match.history)
         self.pending: deque[m.RgbdFrame] = deque(maxlen=16)

@@ -267,3 +267,29 @@ def test_the_gate_keeps_a_net_calling_everything_hand_from_taking_the_far_object
     assert gated.is_hand[t == syn.HAND].mean() > 0.97
     # ... and the object beyond the gate's 7 cm is object again
     assert gated.reason is None and len(gated.object_points) > 100
+
+
+def test_the_tip_filter_averages_a_still_grip_and_starts_over_when_the_grip_moves():
+    from services.perception.pipeline import TipFilter
+
+    rng = np.random.default_rng(0)
+    palm, thumb = np.array([0.1, 0.0, 0.8]), np.array([0.16, 0.03, 0.78])
+    f = TipFilter(0.3, reset_m=0.06)
+    raw_err, filt_err = [], []
+    for k in range(60):
+        shared = rng.normal(0, 0.004, 3)  # the whole skeleton shifted (cancels in the offset)
+        kp = {"palm": palm + shared + rng.normal(0, 0.008, 3), "thumb": thumb + shared + rng.normal(0, 0.015, 3)}
+        out = f.update(kp, k * 66_000_000)
+        if k >= 10:
+            raw_err.append(np.linalg.norm(kp["thumb"] - thumb))
+            filt_err.append(np.linalg.norm(out["thumb"] - thumb))
+    assert np.mean(filt_err) < 0.6 * np.mean(raw_err)
+    # the thumb moves 8 cm (a new grip): one such frame is an outlier, the third in a row restarts
+    moved = {"palm": palm, "thumb": thumb + np.array([0.0, 0.08, 0.0])}
+    assert np.linalg.norm(f.update(moved, 60 * 66_000_000)["thumb"] - thumb) < 0.02
+    f.update(moved, 61 * 66_000_000)
+    assert np.allclose(f.update(moved, 62 * 66_000_000)["thumb"], moved["thumb"])
+    # a tracking gap starts over too
+    later = {"palm": palm, "thumb": thumb}
+    assert np.allclose(f.update(later, 80 * 66_000_000)["thumb"], thumb)
+    assert f.update(later | {"hand_tip": thumb}, 81 * 66_000_000).keys() == {"thumb", "hand_tip"}
