@@ -95,6 +95,8 @@ class PlannerConfig(ServiceConfig):
     future_tolerance_s: float = Field(0.005, ge=0, description="inputs stamped further in the future are refused (DESIGN)")
     min_hand_points: int = Field(20, ge=1, description="fewer hand points than this: no hand")
     max_obstacle_points: int = Field(500, ge=1, description="hand points sent to control as obstacles (downsampled)")
+    object_obstacle_points: int = Field(200, ge=0, description="object points added to control's obstacles on the way to a standoff or the clear pose (ours: the palm swept into a held cereal box's corner on the way and the giver let go; 0 = off)")
+    object_obstacle_until_m: float = Field(0.08, ge=0, description="... until the tcp is this near the standoff, where the grasp's approach corridor is known free of the object (their repulsion would hold the gripper off the standoff)")
     max_check_points: int = Field(400, ge=1, description="hand points used in the collision checks (downsampled)")
     forearm_radius_m: float = Field(0.04, ge=0, description="the giver's forearm, unseen by the camera crop, joins the hand points as a cylinder of this radius along the palm frame's -x (ours; 0 = off)")
     forearm_from_m: float = Field(0.06, ge=0, description="the forearm cylinder starts this far behind the palm keypoint")

@@ -90,6 +90,25 @@ def check_points(clouds: m.HandObjectClouds, cfg: PlannerConfig, arm: np.ndarray
     return np.concatenate([subsample(np.asarray(clouds.hand_points), cfg.max_check_points), arm])
 
 
+def with_object_obstacles(obstacles: np.ndarray, object_points: np.ndarray, target: np.ndarray,
+                          T_hand: np.ndarray | None, n: int, until_m: float) -> np.ndarray:
+    """The obstacles for control on the way to a standoff or the clear pose: the hand's, and up to
+    ``n`` object points while the tcp is farther than ``until_m`` from the target's tcp.
+
+    The checks keep the standoff and the joint path clear of the giver; control's motion policy
+    moves in task space, not along that joint path, and on the way it can sweep the gripper
+    through the object (seen: the palm met a held cereal box's corner and the giver let go).
+    Near the standoff the object goes out of the set again: the grasp's approach corridor is
+    free of it by construction, and its repulsion there would hold the gripper off the target."""
+    if n <= 0 or not len(object_points):
+        return obstacles
+    if T_hand is not None:
+        off = HAND_TCP_OFFSET * (np.asarray(target)[:3, 2] - T_hand[:3, 2])
+        if float(np.linalg.norm(np.asarray(target)[:3, 3] - T_hand[:3, 3] + off)) <= until_m:
+            return obstacles
+    return np.concatenate([obstacles, subsample(object_points, n).astype(np.float32, copy=False)])
+
+
 def forearm_points(palm: np.ndarray, from_m: float, to_m: float, radius_m: float, step_m: float = 0.02,
                    per_ring: int = 8) -> np.ndarray:
     """(N, 3) float32 points on a cylinder standing in for the giver's forearm, from the palm pose.
@@ -490,6 +509,9 @@ class Planner:
             target[:3, 3] = self.drop_pose[:3, 3] - HAND_TCP_OFFSET * T_hand[:3, 2]
         if mode in ("track_pose", "grasp_line") and target is None:
             mode = "hold"  # nothing to go to this tick: stop rather than guess
+        if intent.target in ("standoff", "clear") and target is not None and clouds is not None:
+            obstacles = with_object_obstacles(obstacles, np.asarray(clouds.object_points), target, T_hand,
+                                              cfg.object_obstacle_points, cfg.object_obstacle_until_m)
         self._seq += 1
         return m.MotionCommand(
             # the camera frame this command was computed from: latency is traced from it

@@ -47,7 +47,11 @@ def test_fresh_inputs_lead_to_an_approach_with_obstacles_and_deadline(planner):
     cmd = out.command
     assert cmd.mode == "track_pose" and cmd.gripper == "open"
     assert cmd.deadline_ns == cmd.header.stamp_ns + 200 * MS
-    assert cmd.obstacles is not None and 0 < len(cmd.obstacles) <= 500
+    assert cmd.obstacles is not None and 0 < len(cmd.obstacles) <= 500 + 200
+    # on the way from home the object is an obstacle too (the standoff is far)
+    obj = np.asarray(scene.clouds(t).object_points)
+    d = np.linalg.norm(np.asarray(cmd.obstacles)[:, None, :] - obj[None], axis=2).min(axis=1)
+    assert (d < 1e-6).sum() >= min(len(obj), 200)
     assert cmd.grasp_id in (0, 1, 2)
     sel = out.selection
     np.testing.assert_allclose(cmd.target.position, sel.standoff[:3, 3], atol=1e-9)
@@ -519,3 +523,18 @@ def test_a_grasp_that_closed_on_nothing_is_not_tried_again_while_the_hand_stays(
     assert planner.metrics.counters.get("skipped_failed_grasp", 0) >= 1
     # once the giver's palm has moved (the object with it), the place may be tried again
     assert not planner._near_failed(t, first[None], np.array([0.69, 0.0, 0.38]) + 0.1).any()
+
+
+def test_object_points_are_obstacles_on_the_way_and_not_at_the_standoff():
+    from common.geometry import make_transform
+    from services.planner.planner import with_object_obstacles
+
+    hand = np.zeros((5, 3), np.float32)
+    obj = np.random.default_rng(0).normal([0.6, 0.0, 0.4], 0.03, (900, 3)).astype(np.float32)
+    standoff = make_transform(np.eye(3), [0.45, 0.0, 0.4])
+    far = make_transform(np.eye(3), [0.3, 0.1, 0.5])
+    near = make_transform(np.eye(3), [0.45, 0.0, 0.45])  # 5 cm off the standoff
+    assert len(with_object_obstacles(hand, obj, standoff, far, 200, 0.08)) == 5 + 200
+    assert len(with_object_obstacles(hand, obj, standoff, None, 200, 0.08)) == 5 + 200
+    assert len(with_object_obstacles(hand, obj, standoff, near, 200, 0.08)) == 5
+    assert len(with_object_obstacles(hand, obj, standoff, far, 0, 0.08)) == 5

@@ -58,7 +58,7 @@ def test_service_approaches_on_fresh_inputs(bus, start_service):
         assert proc.alive(), proc.log()
         assert got, f"no approach command; log:\n{proc.log()}"
         cmd = got[-1]
-        assert cmd.target is not None and cmd.obstacles is not None and len(cmd.obstacles) <= 500
+        assert cmd.target is not None and cmd.obstacles is not None and len(cmd.obstacles) <= 500 + 200 + 200  # hand, object, forearm
         assert cmd.deadline_ns - cmd.header.stamp_ns == 200_000_000
         # commands keep coming every tick (the rate itself is measured in bench/planner.py)
         commands.drain()
