@@ -10,8 +10,9 @@ rate; it publishes what comes back. Everything between is here, so that tests an
 2. grasp selection (`select.select_grasp` with the Panda checks of `checks.RobotChecker`) while
    the robot is not executing a grasp, biased to the previous choice;
 3. the task model (`task.TaskModel`) on an `Observation` of it all;
-4. the command of the chosen action, with the hand points (downsampled) as obstacles for
-   control's collision policy and a 200 ms deadline.
+4. the command of the chosen action, with the hand points (downsampled) and the giver's forearm
+   as obstacles for control's collision policy (on the way to a standoff or the clear pose the
+   object too, `with_object_obstacles`) and a 200 ms deadline.
 
 The grasp the robot commits to is frozen when the grasp starts (control's grasp_line is open
 loop): its pushed-in pose is the grasp_line target and its standoff the retreat pose, also the
