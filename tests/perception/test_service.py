@@ -56,6 +56,15 @@ def test_service_publishes_clouds_and_counts_rejected_frames(bus, start_service)
     wrong = frame.model_copy(update={"intrinsics": syn.intrinsics(640, 360)})
     rgbd.put(wrong)
     body_pub.put(body)
+
+    def bad_counted():
+        mm = metrics.latest()
+        return mm is not None and mm.counters.get("bad_frame", 0) >= 1
+
+    # one at a time: a service that is behind skips every pending frame but the newest, so on a
+    # loaded machine the wrong-sized frame can be skipped, not refused, and never counted (the
+    # likely cause of one failed clean-clone run)
+    assert wait_for(bad_counted, 10.0), (metrics.latest(), svc.log())
     # a frame without a tracked hand
     frame, body = _frames(time.time_ns())
     rgbd.put(frame)
