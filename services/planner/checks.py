@@ -505,9 +505,12 @@ class RobotChecker:
 
         if not len(self.hand):
             return False
-        margin = self.p.closing_clearance_m + self.p.clearance_hysteresis_m - slack
-        inside = points_in_closing_region(grasp, self.hand, margin=max(0.0, margin))
+        inside = points_in_closing_region(grasp, self.hand, margin=self._closing_margin(slack))
         return int(np.count_nonzero(inside)) > 2
+
+    def _closing_margin(self, slack: float = 0.0) -> float:
+        """The closing region's margin for a new choice (``slack`` 0) or the kept one."""
+        return max(0.0, self.p.closing_clearance_m + self.p.clearance_hysteresis_m - slack)
 
     def gripper_clear(self, grasp: np.ndarray) -> bool:
         from common.robot.gripper import gripper_collision
@@ -558,8 +561,7 @@ class RobotChecker:
         order, sl = order[~hit], sl[~hit]
         if not len(order):
             return order
-        inside = points_in_closing_region(cands.grasp[order], self.hand,
-                                          margin=p.closing_clearance_m + p.clearance_hysteresis_m)
+        inside = points_in_closing_region(cands.grasp[order], self.hand, margin=self._closing_margin())
         pinch = np.count_nonzero(np.asarray(inside).reshape(len(order), -1), axis=1) > 2
         for r in np.flatnonzero(pinch & (sl > 0)):  # the previous choice: its hysteresis
             pinch[r] = self.hand_between_fingers(cands.grasp[order[r]], sl[r])
