@@ -101,6 +101,8 @@ class PlannerConfig(ServiceConfig):
     forearm_radius_m: float = Field(0.04, ge=0, description="the giver's forearm, unseen by the camera crop, joins the hand points as a cylinder of this radius along the palm frame's -x (ours; 0 = off)")
     forearm_from_m: float = Field(0.06, ge=0, description="the forearm cylinder starts this far behind the palm keypoint")
     forearm_to_m: float = Field(0.34, ge=0, description="and ends this far behind it (a 26 cm forearm and the sleeve)")
+    forearm_history_s: float = Field(0.3, ge=0, description="the forearm is every cylinder of the frames this recent (ours: its direction comes from the wrist and palm keypoints and swings by 20 degrees from frame to frame, 10 cm at the elbow; seen: the palm met a sleeve the current frame had put elsewhere; 0 = this frame's only)")
+    forearm_history_deg: float = Field(8.0, ge=0, description="... each at least this far in direction from the ones kept (nearer ones add points, not cover)")
     pose_memory: float = Field(0.7, ge=0, lt=1, description="per-grasp-id position smoothing in the base frame (ours; 0 = raw poses)")
     keep_choice_s: float = Field(0.5, ge=0, description="when the previous choice fails its checks, keep approaching it (where it was) for this long after it last passed, rather than switch to another grasp or drop to tracking (ours; 0 = the paper: re-choose every tick); no grasp starts from a held choice")
     keep_missing_s: float = Field(1.0, ge=0, description="keep the chosen grasp as a candidate this long after the grasp set dropped it (where it was last seen)")

@@ -76,11 +76,20 @@ def _push_to(grasp: np.ndarray, pushed: np.ndarray, d: float) -> np.ndarray:
     return out
 
 
-def giver_arm_points(clouds: m.HandObjectClouds, cfg: PlannerConfig) -> np.ndarray:
-    """The forearm cylinder (`forearm_points`) behind this frame's palm, or none when it is off."""
+def giver_arm_points(clouds: m.HandObjectClouds, cfg: PlannerConfig,
+                     earlier: list[np.ndarray] | tuple = ()) -> np.ndarray:
+    """The forearm cylinders (`forearm_points`) behind this frame's palm and behind each of the
+    ``earlier`` palm poses (4, 4) whose forearm direction differs by ``forearm_history_deg`` from
+    the ones already taken, or none when the forearm is off."""
     if cfg.forearm_radius_m <= 0:
         return np.zeros((0, 3), np.float32)
-    return forearm_points(pose_to_matrix(clouds.palm), cfg.forearm_from_m, cfg.forearm_to_m, cfg.forearm_radius_m)
+    palms = [pose_to_matrix(clouds.palm)]
+    cos_min = np.cos(np.radians(cfg.forearm_history_deg))
+    for T in reversed(list(earlier)):
+        if all(float(T[:3, 0] @ P[:3, 0]) < cos_min for P in palms):
+            palms.append(T)
+    return np.concatenate([forearm_points(T, cfg.forearm_from_m, cfg.forearm_to_m, cfg.forearm_radius_m)
+                           for T in palms])
 
 
 def check_points(clouds: m.HandObjectClouds, cfg: PlannerConfig, arm: np.ndarray | None = None) -> np.ndarray:
@@ -268,6 +277,8 @@ class Planner:
         self._found: tuple[Selection, int] | None = None  # the last feasible choice and when
         # grasps that closed on nothing: (grasp pose (4, 4) in base, giver's palm then, stamp)
         self._failed: list[tuple[np.ndarray, np.ndarray, int]] = []
+        # the giver's palm poses of the last forearm_history_s: (source stamp, pose (4, 4))
+        self._palms: list[tuple[int, np.ndarray]] = []
         self.held = False  # this tick approaches the last feasible choice, not a freshly checked one
         self._seq = 0
 
@@ -288,6 +299,17 @@ class Planner:
 
     # -- the tick --
 
+    def _recent_palms(self, clouds: m.HandObjectClouds) -> list[np.ndarray]:
+        """The palm poses of the frames before this one within ``forearm_history_s`` (oldest
+        first), and this frame's pose remembered for the next ticks."""
+        stamp = clouds.header.stamp_ns
+        horizon = stamp - int(self.config.forearm_history_s * 1e9)
+        earlier = [T for s, T in self._palms if horizon <= s < stamp]
+        if not self._palms or self._palms[-1][0] != stamp:
+            self._palms.append((stamp, pose_to_matrix(clouds.palm)))
+        self._palms = [(s, T) for s, T in self._palms if s >= horizon]
+        return earlier
+
     def tick(self, now_ns: int, grasps: m.GraspSet | None, clouds: m.HandObjectClouds | None,
              state: m.RobotState | None, episode: list[m.EpisodeEvent] | tuple = ()) -> TickResult:
         cfg = self.config
@@ -304,7 +326,7 @@ class Planner:
         vision_fresh = fresh["clouds"] and fresh["grasps"]
         hand = np.zeros((0, 3), np.float32) if clouds is None else np.asarray(clouds.hand_points)
         hand_visible = clouds is not None and len(hand) >= cfg.min_hand_points
-        arm = giver_arm_points(clouds, cfg) if hand_visible else np.zeros((0, 3), np.float32)
+        arm = giver_arm_points(clouds, cfg, self._recent_palms(clouds)) if hand_visible else np.zeros((0, 3), np.float32)
         obstacles = np.concatenate([subsample(hand, cfg.max_obstacle_points).astype(np.float32, copy=False), arm])
 
         q = None if state is None else np.asarray(state.q, dtype=np.float64)

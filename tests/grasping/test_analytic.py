@@ -171,6 +171,58 @@ def test_a_sheet_is_not_given_a_mirrored_back_and_is_pinched_at_its_edge(rng):
     assert len(p) > 0 and np.all(s > 0)
 
 
+def _turned_box(rng, half=(0.095, 0.0325, 0.135), yaw_deg=40.0, noise=0.0015):
+    """A cereal box (19 x 6.5 x 27 cm) turned about z so that the default camera sees two of
+    its faces across a corner, with depth noise; and its rotation."""
+    eye = np.asarray(analytic.AnalyticParams().viewpoint)
+    c = np.array([0.6, 0.0, 0.4])
+    a = np.radians(yaw_deg)
+    R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    local = box_cloud(np.zeros(3), half, 500, R.T @ (c - eye), rng).astype(float)
+    pts = local @ R.T + c
+    pts += rng.normal(0, noise, pts.shape)
+    return pts.astype(np.float32), R, c, np.asarray(half)
+
+
+def test_a_box_seen_across_a_corner_is_fitted_and_completed_within_itself(rng):
+    pts, R, c, half = _turned_box(rng)
+    params = analytic.AnalyticParams()
+    frame = analytic.prepare_frame(pts, np.zeros((0, 3)), None, params, rng)
+    box = frame.box
+    assert box is not None and box.faces >= 2
+    # its axes are the box's (up to order and sign) and its extents the box's
+    match = np.abs(R.T @ box.R)
+    assert np.all(match.max(axis=1) > np.cos(np.radians(4)))
+    order = match.argmax(axis=0)
+    np.testing.assert_allclose(box.hi - box.lo, 2 * half[order], atol=0.006)
+    # the completed back lies on the box's unseen faces: nothing beyond the box (the mirror
+    # through the deepest point puts points up to a box's depth outside it)
+    inside = np.abs((frame.points - c) @ R) <= half + 0.006
+    assert inside.all(axis=1).mean() > 0.99
+    mirrored, _ = analytic.complete_back(frame.points[frame.observed], frame.normals[frame.observed],
+                                         np.asarray(params.viewpoint))
+    assert (np.abs((mirrored - c) @ R) <= half + 0.006).all(axis=1).mean() < 0.8
+    # a cylinder is not a box
+    bottle = cylinder_cloud(OBJ, 0.035, 0.2, 900, [0.3, 0.85, -0.1], rng)
+    assert analytic.prepare_frame(bottle, np.zeros((0, 3)), None, params, rng).box is None
+
+
+def test_a_box_is_pinched_across_its_thin_side_and_a_wedge_scores_less(rng):
+    pts, R, c, half = _turned_box(rng)
+    params = analytic.AnalyticParams()
+    frame = analytic.prepare_frame(pts, np.zeros((0, 3)), None, params, rng)
+    thin = R[:, 1]  # the 6.5 cm axis: the only one that fits the 8 cm opening
+    pinches = analytic.box_pinches(frame, rng, params)
+    assert len(pinches) > 0 and np.all(np.abs(pinches[:, :3, 1] @ thin) > 0.999)
+    p, s, _ = analytic.sample(frame, 30, rng, params)
+    assert len(p) > 0
+    assert np.mean(np.abs(p[:10, :3, 1] @ thin) > np.cos(np.radians(params.box_aligned_deg))) >= 0.8
+    # the alignment factor: 1 on a box axis, the floor across an edge at 45 degrees
+    diag = (R[:, 0] + R[:, 1]) / np.sqrt(2)
+    f = analytic.box_alignment(frame.box, np.stack([thin, diag]), params)
+    assert f[0] == pytest.approx(1.0, abs=0.02) and f[1] == pytest.approx(params.box_wedge_floor)
+
+
 def test_grasps_reaching_where_the_crop_cut_the_object_are_blocked(rng):
     """A 40 cm bar held in the middle and cropped 19 cm about the palm: its cropped ends are cuts,
     so a grasp approaching along the bar from an end would drive the palm into the unseen rest;

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from common import messages as m
 from common.robot.paths import interpolate
@@ -485,6 +486,40 @@ def test_the_forearm_behind_the_palm_is_an_obstacle(planner):
     assert out.command.obstacles is not None
     obs = np.asarray(out.command.obstacles)
     assert (obs[:, 0] > 0.74).sum() >= len(pts)  # the forearm went to control with the hand points
+
+
+def test_the_forearm_is_every_recent_frames_cylinder(planner):
+    """The forearm's direction comes from two noisy keypoints: the planner keeps the cylinders of
+    the last forearm_history_s that point elsewhere, and forgets older ones."""
+    from common.geometry import matrix_to_pose, pose_to_matrix
+    from services.planner.planner import giver_arm_points
+
+    cfg = planner.config
+    flat = scene.clouds(T0)
+    flat_T = pose_to_matrix(flat.palm)
+
+    def raised(deg):  # the giver's forearm turned up by deg about the palm's y
+        T = flat_T.copy()
+        T[:3, :3] = flat_T[:3, :3] @ Rotation.from_euler("y", deg, degrees=True).as_matrix()
+        return T
+
+    one = giver_arm_points(flat, cfg)
+    both = giver_arm_points(flat, cfg, [raised(40), raised(3)])
+    assert len(both) == 2 * len(one)  # the 3-degree one (noise) adds nothing
+    assert both[:, 2].max() > one[:, 2].max() + 0.15  # the raised arm's cylinder climbs 20 cm
+
+    def obstacles_at(t, T):
+        c = scene.clouds(t).model_copy(update={"palm": matrix_to_pose(T)})
+        out = planner.tick(t, scene.grasp_set(t), c, scene.robot_state(t, planner.q_home, planner.kin))
+        return np.asarray(out.command.obstacles)
+
+    def high(obs):
+        return int((obs[:, 2] > one[:, 2].max() + 0.15).sum())
+
+    assert high(obstacles_at(T0, raised(40))) > 0
+    assert high(obstacles_at(T0 + 66 * MS, flat_T)) > 0  # the raised arm is still there
+    late = T0 + 66 * MS + int(cfg.forearm_history_s * 1e9) + 66 * MS
+    assert high(obstacles_at(late, flat_T)) == 0  # and gone after the history
 
 
 def test_a_grasp_that_closed_on_nothing_is_not_tried_again_while_the_hand_stays(planner):
