@@ -252,7 +252,12 @@ def fit_box(points: np.ndarray, normals: np.ndarray, params: AnalyticParams) -> 
     R = np.stack([n1, n2, np.cross(n1, n2)], axis=1)
     origin = points.mean(axis=0)
     loc = (points - origin) @ R
-    lo, hi = np.percentile(loc, 0.5, axis=0), np.percentile(loc, 99.5, axis=0)
+    # the extents from the points that lie within the bulk's box: a few hand points labelled
+    # object on the box's far side (seen: the giver's fingers) would make it 2-3 cm thicker
+    lo, hi = np.percentile(loc, 2.0, axis=0), np.percentile(loc, 98.0, axis=0)
+    grow = params.box_face_tol + 0.03 * (hi - lo)  # what the 2% trimmed off a uniform face, and noise
+    bulk = np.all((loc >= lo - grow) & (loc <= hi + grow), axis=1)
+    lo, hi = np.percentile(loc[bulk], 0.5, axis=0), np.percentile(loc[bulk], 99.5, axis=0)
     # a seen face's plane is the median of its points: the extreme percentile sits a couple
     # of noise sigmas (along the camera ray) outside it
     for k in range(3):
