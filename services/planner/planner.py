@@ -76,20 +76,36 @@ def _push_to(grasp: np.ndarray, pushed: np.ndarray, d: float) -> np.ndarray:
     return out
 
 
+def palm_points(palm: np.ndarray, radius_m: float, n: int = 64) -> np.ndarray:
+    """(n, 3) float32 points on a sphere of ``radius_m`` about the palm keypoint, spread evenly
+    (a Fibonacci lattice): the giver's palm, which holds the object from behind and which the
+    camera mostly does not see (seen: a pad met the palm on the cereal box's far face twice in
+    one evaluation)."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(1.0 - z * z)
+    phi = k * np.pi * (3.0 - np.sqrt(5.0))
+    unit = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    return (np.asarray(palm, float)[:3, 3] + radius_m * unit).astype(np.float32)
+
+
 def giver_arm_points(clouds: m.HandObjectClouds, cfg: PlannerConfig,
                      earlier: list[np.ndarray] | tuple = ()) -> np.ndarray:
-    """The forearm cylinders (`forearm_points`) behind this frame's palm and behind each of the
+    """The giver's unseen parts: the palm sphere (`palm_points`, when ``palm_radius_m`` > 0), and
+    the forearm cylinders (`forearm_points`) behind this frame's palm and behind each of the
     ``earlier`` palm poses (4, 4) whose forearm direction differs by ``forearm_history_deg`` from
-    the ones already taken, or none when the forearm is off."""
+    the ones already taken (when ``forearm_radius_m`` > 0)."""
+    palm_T = pose_to_matrix(clouds.palm)
+    palm = palm_points(palm_T, cfg.palm_radius_m) if cfg.palm_radius_m > 0 else np.zeros((0, 3), np.float32)
     if cfg.forearm_radius_m <= 0:
-        return np.zeros((0, 3), np.float32)
-    palms = [pose_to_matrix(clouds.palm)]
+        return palm
+    palms = [palm_T]
     cos_min = np.cos(np.radians(cfg.forearm_history_deg))
     for T in reversed(list(earlier)):
         if all(float(T[:3, 0] @ P[:3, 0]) < cos_min for P in palms):
             palms.append(T)
-    return np.concatenate([forearm_points(T, cfg.forearm_from_m, cfg.forearm_to_m, cfg.forearm_radius_m)
-                           for T in palms])
+    return np.concatenate([palm] + [forearm_points(T, cfg.forearm_from_m, cfg.forearm_to_m, cfg.forearm_radius_m)
+                                    for T in palms])
 
 
 def check_points(clouds: m.HandObjectClouds, cfg: PlannerConfig, arm: np.ndarray | None = None) -> np.ndarray:
@@ -494,6 +510,7 @@ class Planner:
         return Observation(
             now_ns=now_ns, robot_fresh=fresh["robot"], vision_fresh=vision_fresh, hand_visible=hand_visible,
             palm_position=palm, palm_stamp_ns=None if clouds is None else clouds.header.stamp_ns,
+            palm_axis=None if clouds is None else tuple(pose_to_matrix(clouds.palm)[:3, 0]),
             has_grasp=sel is not None and sel.found,
             standoff_pos_err_m=s_err, standoff_rot_err_rad=r_err, retreat_err_m=retreat_err,
             drop_err_m=drop_err, home_err_rad=home_err,

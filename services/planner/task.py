@@ -22,6 +22,12 @@ Choices written down here (the paper is silent on them):
   (0.9 m, the Panda's reach) of the robot's base. Once presented, the robot keeps
   following the hand reactively even when it moves again, until the hand is lost for
   ``hand_lost_s``.
+- While the giver turns the object (the forearm's direction, the palm frame's x, averaged over
+  the last ``turn_recent_s``, is ``turn_angle_deg`` from its average over the second before),
+  the robot keeps clear
+  (`HoldOff`, the clear pose) and approaches again ``turn_hold_s`` after it stops: the grasp
+  chosen before is stale, and the forearm sweeps the space around the object. The palm's
+  position says nothing here: it stays put while the arm turns about it.
 - Stale or future-stamped vision inputs (clouds, grasps) never start or continue an approach or
   a grasp: the robot holds where it is (`Pause`) for as long as vision stays stale (a dead
   camera or perception process says nothing about where the hand is), and goes home once fresh
@@ -60,6 +66,10 @@ class TaskParams:
     still_speed_mps: float = 0.02
     still_time_s: float = 0.5
     still_window_s: float = 1.0
+    turn_angle_deg: float = 30.0
+    turn_recent_s: float = 0.25
+    turn_reference_s: float = 1.0
+    turn_hold_s: float = 0.5
     hand_lost_s: float = 0.5
     present_reach_m: float = 0.9
     at_standoff_pos_m: float = 0.02
@@ -89,6 +99,7 @@ class Observation:
     hand_visible: bool
     palm_position: tuple[float, float, float] | None = None
     palm_stamp_ns: int | None = None
+    palm_axis: tuple[float, float, float] | None = None  # the palm frame's x: wrist to palm, along the forearm
     has_grasp: bool = False
     standoff_pos_err_m: float | None = None
     standoff_rot_err_rad: float | None = None
@@ -107,6 +118,7 @@ class World:
     vision_fresh: bool = False
     hand_present: bool = False
     presented: bool = False
+    turning: bool = False
     has_grasp: bool = False
     at_standoff: bool = False
     gripper_open: bool = True
@@ -194,6 +206,22 @@ class TrackObject(Action):
     eff = {}
     intent = Intent("track_pose", "clear", "open")
     reason = "no feasible grasp: tracking the object from a clear pose"
+
+
+class HoldOff(Action):
+    """The giver is turning the object (its forearm swings): keep clear until it stops. The
+    grasp chosen before the turn is stale, and the forearm sweeps through the space around the
+    object on its way (seen: a forearm swung up from horizontal into the gripper waiting above
+    the cereal box at its standoff)."""
+
+    name = "hold_off"
+    pre = (
+        {"hand_present": True, "vision_fresh": True, "presented": True, "turning": True,
+         "holding": False, "grasp_active": False, "grasp_failed": False},
+    )
+    eff = {"turning": False}
+    intent = Intent("track_pose", "clear", "open")
+    reason = "the giver is turning the object: keeping clear until it stops"
 
 
 class Approach(Action):
@@ -289,7 +317,7 @@ class HoldStale(Action):
 # In the order of the task (the paper's figure: wait, approach, grasp, drop); `TaskModel` checks
 # them from the end. HoldStale is last so that it wins whenever the robot state is stale.
 ACTIONS: tuple[type[Action], ...] = (
-    WaitHome, Pause, TrackObject, Approach, Recover, Grasp, Retreat, Drop, Release, Done, HoldStale,
+    WaitHome, Pause, TrackObject, Approach, HoldOff, Recover, Grasp, Retreat, Drop, Release, Done, HoldStale,
 )
 
 
@@ -349,6 +377,62 @@ class StillnessDetector:
         return self._still_since is not None and now_ns - self._still_since >= self.hold_ns
 
 
+class TurnDetector:
+    """The forearm is turning when its direction (the palm frame's x), averaged over the last
+    ``recent_s``, is more than ``angle_deg`` away from its average over the ``reference_s``
+    before that; it counts as turning for ``hold_s`` after the last such frame.
+
+    Averages, because the direction comes from two tracked keypoints 8 cm apart, each with
+    about 1.5 cm of noise: it swings by 15-20 degrees from frame to frame on a still hand. A
+    mean of 4 frames (0.25 s at 15 Hz) against one of 15 differs by 7 degrees (median) and
+    25 at most in 2000 frames of a still hand with 19 degrees of noise per frame; a 90-degree
+    turn in 0.8 s passes 30 degrees 0.3-0.45 s in (tests/planner/test_task.py). The palm's position does not tell: it stays put while the arm turns about it.
+    """
+
+    def __init__(self, angle_deg: float = 30.0, recent_s: float = 0.25, reference_s: float = 1.0,
+                 hold_s: float = 0.5):
+        self.recent_ns, self.reference_ns = int(recent_s * 1e9), int(reference_s * 1e9)
+        self.hold_ns = int(hold_s * 1e9)
+        self.max_rad = np.radians(angle_deg) if angle_deg > 0 else None
+        self._hist: deque[tuple[int, np.ndarray]] = deque()
+        self._turned_ns: int | None = None
+        self.angle_rad: float | None = None
+
+    def reset(self) -> None:
+        self._hist.clear()
+        self._turned_ns = None
+        self.angle_rad = None
+
+    def update(self, stamp_ns: int, axis) -> bool:
+        if self.max_rad is None:
+            return False
+        a = np.asarray(axis, dtype=float)
+        n = float(np.linalg.norm(a))
+        if n < 1e-9 or (self._hist and stamp_ns <= self._hist[-1][0]):
+            return self.turning(stamp_ns)
+        self._hist.append((stamp_ns, a / n))
+        split = stamp_ns - self.recent_ns
+        while self._hist and self._hist[0][0] <= split - self.reference_ns:
+            self._hist.popleft()
+        recent = [v for t, v in self._hist if t > split]
+        before = [v for t, v in self._hist if t <= split]
+        self.angle_rad = None
+        if len(recent) >= 3 and len(before) >= 5:
+            m1, m0 = np.mean(recent, axis=0), np.mean(before, axis=0)
+            cos = float(m1 @ m0) / max(float(np.linalg.norm(m1) * np.linalg.norm(m0)), 1e-12)
+            self.angle_rad = float(np.arccos(np.clip(cos, -1.0, 1.0)))
+            if self.angle_rad > self.max_rad:
+                self._turned_ns = stamp_ns
+                # the reference starts over from here: a turn that goes on is seen again
+                # against it, and once the arm stops the old direction no longer counts
+                while self._hist and self._hist[0][0] <= split:
+                    self._hist.popleft()
+        return self.turning(stamp_ns)
+
+    def turning(self, now_ns: int) -> bool:
+        return self._turned_ns is not None and now_ns - self._turned_ns <= self.hold_ns
+
+
 @dataclass
 class Memory:
     """What the task model remembers between ticks (latches and the attempt count)."""
@@ -396,11 +480,14 @@ class TaskModel:
         self.mem = Memory()
         self.still = StillnessDetector(self.params.still_speed_mps, self.params.still_time_s,
                                        self.params.still_window_s)
+        self.turn = TurnDetector(self.params.turn_angle_deg, self.params.turn_recent_s,
+                                 self.params.turn_reference_s, self.params.turn_hold_s)
 
     def reset(self) -> None:
         """A new episode: forget attempts, latches and the palm history."""
         self.mem = Memory()
         self.still.reset()
+        self.turn.reset()
 
     def choose(self, w: World) -> Action:
         for action in reversed(self.actions):
@@ -421,6 +508,8 @@ class TaskModel:
                 near = float(np.linalg.norm(np.asarray(obs.palm_position, dtype=float))) <= p.present_reach_m
                 if still and near:
                     mem.presented = True
+            if obs.palm_axis is not None:
+                self.turn.update(obs.palm_stamp_ns or now, obs.palm_axis)
         if obs.vision_fresh:
             hand_present = mem.hand_last_seen_ns is not None and now - mem.hand_last_seen_ns <= p.hand_lost_s * 1e9
             mem.hand_present = hand_present
@@ -433,6 +522,7 @@ class TaskModel:
         if not hand_present:
             mem.presented = False
             self.still.reset()
+            self.turn.reset()
 
         # the gripper's grasp flag decides: a letter or a card held between the pads reads under
         # empty_width_m (seen: a spoon held at 1.6 mm let go as "closed on nothing")
@@ -484,6 +574,7 @@ class TaskModel:
             vision_fresh=obs.vision_fresh,
             hand_present=hand_present,
             presented=mem.presented,
+            turning=self.turn.turning(obs.palm_stamp_ns or now),
             has_grasp=obs.has_grasp,
             at_standoff=at_standoff,
             gripper_open=gripper_open,

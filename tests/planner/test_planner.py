@@ -488,6 +488,25 @@ def test_the_forearm_behind_the_palm_is_an_obstacle(planner):
     assert (obs[:, 0] > 0.74).sum() >= len(pts)  # the forearm went to control with the hand points
 
 
+def test_the_givers_palm_is_a_sphere_of_points_about_the_palm_keypoint(planner):
+    """The palm holds the object from behind, mostly unseen: a sphere of points about the palm
+    keypoint joins the giver's unseen parts (and so the checks and control's obstacles)."""
+    from common.geometry import pose_to_matrix
+    from services.planner.planner import giver_arm_points, palm_points
+
+    c = scene.clouds(T0)
+    centre = np.asarray(c.palm.position)
+    pts = palm_points(pose_to_matrix(c.palm), 0.04)
+    np.testing.assert_allclose(np.linalg.norm(pts - centre, axis=1), 0.04, atol=1e-5)
+    assert np.all(np.abs(pts.mean(axis=0) - centre) < 0.005)  # spread all round
+    cfg = planner.config
+    with_palm = giver_arm_points(c, cfg)
+    without = giver_arm_points(c, cfg.model_copy(update={"palm_radius_m": 0.0}))
+    assert len(with_palm) == len(without) + len(pts)
+    near = np.linalg.norm(with_palm - centre, axis=1) < 0.041
+    assert near.sum() >= len(pts)
+
+
 def test_the_forearm_is_every_recent_frames_cylinder(planner):
     """The forearm's direction comes from two noisy keypoints: the planner keeps the cylinders of
     the last forearm_history_s that point elsewhere, and forgets older ones."""
@@ -503,8 +522,9 @@ def test_the_forearm_is_every_recent_frames_cylinder(planner):
         T[:3, :3] = flat_T[:3, :3] @ Rotation.from_euler("y", deg, degrees=True).as_matrix()
         return T
 
-    one = giver_arm_points(flat, cfg)
-    both = giver_arm_points(flat, cfg, [raised(40), raised(3)])
+    arm_only = cfg.model_copy(update={"palm_radius_m": 0.0})
+    one = giver_arm_points(flat, arm_only)
+    both = giver_arm_points(flat, arm_only, [raised(40), raised(3)])
     assert len(both) == 2 * len(one)  # the 3-degree one (noise) adds nothing
     assert both[:, 2].max() > one[:, 2].max() + 0.15  # the raised arm's cylinder climbs 20 cm
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from services.planner.task import (
-    ACTIONS, Action, Intent, Observation, StillnessDetector, TaskModel, TaskParams, World, plan,
+    ACTIONS, Action, Intent, Observation, StillnessDetector, TaskModel, TaskParams, TurnDetector, World,
+    plan,
 )
 
 MS = 1_000_000
@@ -26,6 +27,8 @@ CASES = [
                   at_standoff=True, gripper_open=False)),
     ("release", dict(holding=True, retreated=True, at_drop=True, dwell_done=True, gripper_open=False)),
     ("done", dict(delivered=True, hand_present=True, presented=True, has_grasp=True)),
+    ("hold_off", dict(hand_present=True, presented=True, has_grasp=True, turning=True)),
+    ("grasp", dict(grasp_active=True, hand_present=True, presented=True, turning=True)),  # open loop: no hold-off
     ("pause", dict(hand_present=True, presented=True, has_grasp=True, vision_fresh=False)),
     ("hold_stale", dict(robot_fresh=False, hand_present=True, presented=True, has_grasp=True)),
     ("hold_stale", dict(robot_fresh=False, holding=True, retreated=True)),
@@ -234,3 +237,48 @@ def test_a_hand_still_out_of_reach_is_not_presenting():
         assert s.tick(palm_position=(1.1, 0.3, 0.4)).action == "wait_home"
     # brought within reach and held still there: the approach starts
     s.run_until("approach", palm_position=(0.6, 0.0, 0.4))
+
+
+def _axis(deg):
+    a = np.radians(deg)
+    return np.array([0.0, np.cos(a), np.sin(a)])  # the forearm along y, raised by deg
+
+
+def test_turn_detector_sees_a_turning_forearm_through_tracking_noise():
+    # a still forearm whose direction swings by ~15 degrees per frame (two keypoints 8 cm apart
+    # with 1.5 cm of noise): never turning in 10 s
+    rng = np.random.default_rng(0)
+    det = TurnDetector(angle_deg=30.0, recent_s=0.25, reference_s=1.0, hold_s=0.5)
+    for k in range(150):
+        assert not det.update(k * 66 * MS, _axis(0) + rng.normal(0.0, 0.19, 3))
+    # the same forearm raised by 90 degrees in 0.8 s: turning before the turn ends, and
+    # no longer turning 0.5 s after it stopped plus a window
+    det.reset()
+    seen, last = None, None
+    for k in range(60):
+        t = k * 66 * MS
+        deg = float(np.clip((t * 1e-9 - 1.0) / 0.8, 0.0, 1.0)) * 90.0
+        if det.update(t, _axis(deg) + rng.normal(0.0, 0.19, 3)):
+            seen = t * 1e-9 if seen is None else seen
+            last = t * 1e-9
+    assert seen is not None and 1.0 < seen < 1.8
+    assert last is not None and last <= 1.8 + 0.25 + 0.5 + 0.1
+
+
+def test_the_robot_holds_off_while_the_giver_turns_the_object():
+    s = Sim(turn_angle_deg=30.0)
+    s.run_until("approach", palm_axis=tuple(_axis(0)))
+    # the arm swings up: the approach gives way to the clear pose, then resumes
+    d = None
+    for k in range(12):
+        d = s.tick(palm_axis=tuple(_axis(min(90.0, 9.0 * (k + 1)))))
+        if d.action == "hold_off":
+            break
+    assert d.action == "hold_off" and d.intent == Intent("track_pose", "clear", "open")
+    d = s.run_until("approach", n=40, palm_axis=tuple(_axis(90)))
+    assert d.intent.target == "standoff"
+    # off (rate 0): a turn changes nothing
+    s = Sim(turn_angle_deg=0.0)
+    s.run_until("approach", palm_axis=tuple(_axis(0)))
+    for k in range(12):
+        assert s.tick(palm_axis=tuple(_axis(min(90.0, 9.0 * (k + 1))))).action == "approach"
