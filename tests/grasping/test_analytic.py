@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from common.robot import gripper as gr
-from services.grasping import analytic
+from services.grasping import analytic, boxes
 from tests.grasping.clouds import blob, box_cloud, cylinder_cloud
 
 VIEW = np.array([1.0, 0.0, -0.3])  # camera beside the robot, looking at the handover zone
@@ -212,14 +212,14 @@ def test_a_box_is_pinched_across_its_thin_side_and_a_wedge_scores_less(rng):
     params = analytic.AnalyticParams()
     frame = analytic.prepare_frame(pts, np.zeros((0, 3)), None, params, rng)
     thin = R[:, 1]  # the 6.5 cm axis: the only one that fits the 8 cm opening
-    pinches = analytic.box_pinches(frame, rng, params)
+    pinches = boxes.box_pinches(frame.box, rng, params)
     assert len(pinches) > 0 and np.all(np.abs(pinches[:, :3, 1] @ thin) > 0.999)
     p, s, _ = analytic.sample(frame, 30, rng, params)
     assert len(p) > 0
     assert np.mean(np.abs(p[:10, :3, 1] @ thin) > np.cos(np.radians(params.box_aligned_deg))) >= 0.8
     # the alignment factor: 1 on a box axis, the floor across an edge at 45 degrees
     diag = (R[:, 0] + R[:, 1]) / np.sqrt(2)
-    f = analytic.box_alignment(frame.box, np.stack([thin, diag]), params)
+    f = boxes.box_alignment(frame.box, np.stack([thin, diag]), params)
     assert f[0] == pytest.approx(1.0, abs=0.02) and f[1] == pytest.approx(params.box_wedge_floor)
 
 
