@@ -107,6 +107,16 @@ def interpolate(q0: np.ndarray, q1: np.ndarray, step: float = DEFAULT_STEP) -> n
     return q0 + np.linspace(0.0, 1.0, n + 1)[:, None] * (q1 - q0)
 
 
+def densify(path: np.ndarray, step: float) -> np.ndarray:
+    """The polyline (K, 7) with points inserted so no joint changes by more than `step` between
+    two (control refuses paths with larger jumps); its own points are kept."""
+    P = np.asarray(path, dtype=np.float64).reshape(-1, 7)
+    if len(P) < 2:
+        return P.copy()
+    parts = [interpolate(a, b, step)[:-1] for a, b in zip(P[:-1], P[1:])]
+    return np.concatenate(parts + [P[-1:]])
+
+
 def _all_free(states: np.ndarray, is_free: IsFree) -> bool:
     batch = getattr(is_free, "batch", None)
     if batch is not None:

@@ -31,6 +31,8 @@ from common.geometry import matrix_to_pose, pose_to_matrix
 from common.robot.gripper import HAND_TCP_OFFSET
 from services.planner.config import PlannerConfig
 from services.planner.checks import RobotChecker
+from common.robot.paths import densify
+from services.planner.progress import ApproachProgress
 from services.planner.select import Selection, clear_pose, pose_error, select_grasp
 from services.planner.task import Decision, Observation, TaskModel
 
@@ -63,6 +65,8 @@ def subsample(points: np.ndarray, n: int) -> np.ndarray:
     return points[idx]
 
 
+# joint step of the paths handed to control (its safety layer refuses jumps over 0.5 rad)
+FOLLOW_PATH_STEP_RAD = 0.25
 HELD = "held"  # Selection.path_kind of a choice kept from an earlier tick, not checked on this one
 
 
@@ -288,8 +292,11 @@ class Planner:
         self.selection: Selection | None = None
         self.latched: Latched | None = None
         self._last_status: tuple | None = None
-        # the joint path control follows while the straight line is blocked (a detour or an RRT): (key, path)
+        # the joint path control follows while the straight line is blocked (a detour or an RRT),
+        # or while RMPflow's approach has stalled (`progress.py`): (key, path)
         self._follow: tuple[tuple[int, bool], np.ndarray] | None = None
+        self._progress = ApproachProgress(self.config.approach_stall_s, self.config.approach_stall_progress_m)
+        self._stalled: tuple[int, bool] | None = None  # the grasp whose approach follows its straight path
         self._found: tuple[Selection, int] | None = None  # the last feasible choice and when
         # grasps that closed on nothing: (grasp pose (4, 4) in base, giver's palm then, stamp)
         self._failed: list[tuple[np.ndarray, np.ndarray, int]] = []
@@ -378,6 +385,7 @@ class Planner:
 
         obs = self._observation(now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q)
         decision = self.task.tick(obs)
+        self._watch_progress(now_ns, decision, sel, obs, q)
         if decision.changed and decision.action == "recover" and self.latched is not None and clouds is not None:
             self._failed.append((self.latched.grasp, np.asarray(clouds.palm.position, dtype=np.float64), now_ns))
             # nor is it held or favoured as the previous choice (`_hold_choice`, switch_margin)
@@ -394,6 +402,38 @@ class Planner:
         command = self._command(now_ns, decision, sel, clouds, obstacles, np.concatenate([hand, arm]), T_hand)
         status = self._status(now_ns, decision, sel)
         return TickResult(command, status, decision, sel, fresh)
+
+    def _watch_progress(self, now_ns: int, decision: Decision, sel: Selection | None, obs: Observation,
+                        q: np.ndarray | None) -> None:
+        """Latch a stalled approach onto its checked straight joint path (`progress.py`), and
+        release it once the arm is at the path's end (RMPflow takes the last centimetres) or the
+        choice changes."""
+        approaching = (decision.action == "approach" and sel is not None and sel.found
+                       and obs.standoff_pos_err_m is not None)
+        if not approaching:
+            if decision.action != "approach":
+                self._progress.reset()
+                self._stalled = None
+            return
+        if self._stalled is not None and self._stalled != sel.key:
+            self._stalled = None
+        if self._stalled is not None:
+            done = (q is not None and self._follow is not None and self._follow[0] == self._stalled
+                    and float(np.max(np.abs(q - self._follow[1][-1]))) < 0.02)
+            if done:
+                self._stalled, self._follow = None, None
+                self._progress.reset()
+            return
+        if self.held:
+            return  # a held choice has no fresh standoff error
+        err = obs.standoff_pos_err_m + 0.1 * (obs.standoff_rot_err_rad or 0.0)
+        far = obs.standoff_pos_err_m > self.task.params.at_standoff_pos_m
+        if (self._progress.update(now_ns * 1e-9, sel.key, err) and far
+                and sel.path_kind == "straight" and sel.path is not None):
+            self._stalled = sel.key
+            self.metrics.count("approach_stalled")
+            log.info("approach stalled %.0f cm from the standoff: following the checked joint path",
+                     100 * obs.standoff_pos_err_m)
 
     def _hold_choice(self, now_ns: int, other: Selection) -> Selection:
         """The previous choice failed its checks this tick: keep approaching it, briefly.
@@ -526,11 +566,14 @@ class Planner:
             target, grasp_id = sel.standoff, sel.grasp_id
             if sel.path_kind == HELD and self._follow is not None and self._follow[0] == sel.key:
                 mode, path = "follow_path", self._follow[1]  # keep following the checked path
-            elif sel.path_kind in ("via", "rrt"):
-                # the straight line is blocked: follow the checked path, the same one every tick
-                # while it stays blocked, so control is not handed a new random path each time
+            elif sel.path_kind in ("via", "rrt") or (self._stalled == sel.key and sel.path is not None):
+                # the straight line is blocked (or RMPflow's approach stalled): follow the checked
+                # path, the same one every tick while it lasts, so control is not handed a new
+                # (random) path each time
                 if self._follow is None or self._follow[0] != sel.key:
-                    self._follow = (sel.key, sel.path)
+                    # a straight path or a detour is its corners only: control takes no jumps
+                    # over 0.5 rad
+                    self._follow = (sel.key, densify(sel.path, FOLLOW_PATH_STEP_RAD))
                 mode, path = "follow_path", self._follow[1]
             else:
                 self._follow = None

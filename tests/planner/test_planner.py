@@ -593,3 +593,46 @@ def test_object_points_are_obstacles_on_the_way_and_not_at_the_standoff():
     assert len(with_object_obstacles(hand, obj, standoff, None, 200, 0.08)) == 5 + 200
     assert len(with_object_obstacles(hand, obj, standoff, near, 200, 0.08)) == 5
     assert len(with_object_obstacles(hand, obj, standoff, far, 0, 0.08)) == 5
+
+
+def test_the_stall_detector_fires_only_when_the_error_stops_falling():
+    from services.planner.progress import ApproachProgress
+
+    det = ApproachProgress(window_s=1.0, min_progress_m=0.01)
+    # falling 5 cm/s: never stalled
+    assert not any(det.update(0.05 * k, "a", 0.5 - 0.0025 * k) for k in range(60))
+    # flat at 30 cm (a few mm of noise): stalled once the flat stretch spans the window
+    rng = np.random.default_rng(0)
+    flags = [det.update(3.0 + 0.05 * k, "a", 0.3 + rng.normal(0, 0.002)) for k in range(40)]
+    first = flags.index(True)
+    assert 19 <= first <= 22 and all(flags[first:])
+    # another grasp starts a new window
+    assert not det.update(5.1, "b", 0.3)
+    assert not ApproachProgress(0.0, 0.01).update(9.0, "a", 0.3)  # 0 = off
+
+
+def test_a_stalled_approach_follows_the_checked_joint_path_to_its_end(planner):
+    out, t = run(planner, 14)
+    assert out.decision.action == "approach" and out.command.mode == "track_pose"
+    # the arm does not move: RMPflow has settled short of the standoff
+    modes = []
+    for _ in range(24):
+        out, t = run(planner, 1, t0=t)
+        modes.append(out.command.mode)
+    assert out.decision.action == "approach"
+    assert modes[0] == "track_pose" and modes[-1] == "follow_path"
+    assert planner.metrics.counters.get("approach_stalled", 0) == 1
+    path = np.asarray(out.command.path)
+    np.testing.assert_allclose(path[0], planner.q_home, atol=1e-6)
+    q_s = out.selection.q_standoff
+    np.testing.assert_allclose(path[-1], q_s, atol=1e-6)
+    # dense enough for control's safety layer (no joint jumps over 0.5 rad), on the checked line
+    assert np.abs(np.diff(path, axis=0)).max() <= 0.25 + 1e-9
+    u = (path - path[0]) @ (q_s - path[0]) / np.dot(q_s - path[0], q_s - path[0])
+    np.testing.assert_allclose(path, path[0] + u[:, None] * (q_s - path[0]), atol=1e-9)
+    # the same path every tick while it lasts
+    out2, t = run(planner, 1, t0=t)
+    np.testing.assert_array_equal(np.asarray(out2.command.path), path)
+    # at the end of the path the arm is at the standoff: the grasp starts
+    out, t = run(planner, 1, t0=t, q=q_s)
+    assert out.decision.action == "grasp" and out.command.mode == "grasp_line"

@@ -131,3 +131,15 @@ def test_shortcut_drops_needless_waypoints():
     np.testing.assert_allclose(short[[0, -1]], zig[[0, -1]])
     assert len(short) < len(zig)
     assert all(straight_line_free(a, b, free) for a, b in zip(short[:-1], short[1:]))
+
+
+def test_densify_keeps_the_corners_and_bounds_every_step():
+    from common.robot.paths import densify
+
+    P = np.array([np.zeros(7), np.r_[1.0, np.zeros(6)], np.r_[1.0, -0.3, np.zeros(5)]])
+    D = densify(P, 0.25)
+    assert np.abs(np.diff(D, axis=0)).max() <= 0.25 + 1e-12
+    for corner in P:
+        assert np.min(np.abs(D - corner).max(axis=1)) < 1e-12
+    assert len(D) == 4 + 2 + 1
+    np.testing.assert_array_equal(densify(P[:1], 0.25), P[:1])
