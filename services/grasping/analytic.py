@@ -102,6 +102,16 @@ class AnalyticParams:
     box_aligned_deg: float = 12.0
     box_wedge_deg: float = 30.0
     box_wedge_floor: float = 0.2
+    # Wedges on any object (`turn_gain`): a pinch holds where the object is at its narrowest
+    # across the pads; where turning the closing axis about the approach by `turn_deg` would
+    # close more than `turn_gain_tol` narrower, the pads sit across a corner or a diagonal and the
+    # object squeezes out once the giver lets go (seen: a toothpaste tube, a toothbrush, a bowl
+    # and a container shot out of the pads at release). Score times 1 down to `turn_floor` at
+    # `turn_gain_full` narrower. Boxes use their axes instead (`box_alignment`).
+    turn_deg: tuple[float, ...] = (-25.0, 25.0)
+    turn_gain_tol: float = 0.004
+    turn_gain_full: float = 0.015
+    turn_floor: float = 0.2
     box_samples: int = 48           # `box_pinches` per sampling call
     box_tilt: float = 0.4           # rad, approach tilt about the closing axis
     # hand-frame z of the box face the fingers reach over (the palm's front is at 0.0584; the
@@ -446,6 +456,7 @@ class _Geometry:
     yc: np.ndarray        # middle of their extent along y
     zc: np.ndarray
     antipodal: np.ndarray  # mean |n . y| of the points at either end of the pinch
+    local: np.ndarray | None = None  # (G, N, 3) the frame's points in each grasp's hand frame
 
 
 def _group_min_max(g: np.ndarray, v: np.ndarray, G: int) -> tuple[np.ndarray, np.ndarray]:
@@ -489,7 +500,53 @@ def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geome
     hi = ly[ins] > ymax[g_in] - 0.004
     a_lo = np.bincount(g_in[lo], weights=ny[lo], minlength=G) / np.maximum(np.bincount(g_in[lo], minlength=G), 1)
     a_hi = np.bincount(g_in[hi], weights=ny[hi], minlength=G) / np.maximum(np.bincount(g_in[hi], minlength=G), 1)
-    return _Geometry(collide, n_in, width, xc, yc, zc, 0.5 * (a_lo + a_hi))
+    return _Geometry(collide, n_in, width, xc, yc, zc, 0.5 * (a_lo + a_hi), local)
+
+
+def turn_gain(frame: Frame, poses: np.ndarray, params: AnalyticParams,
+              local: np.ndarray | None = None) -> np.ndarray:
+    """(G,) how much narrower (m) the object is across the pads with the closing axis turned
+    about the approach by one of `turn_deg`, than as the grasp closes (0 where no turn helps).
+
+    The pads' strip (the closing region's x extent, its depth along z) turns with the fingers;
+    across it the extent of the seen points is taken (the mirrored back is a guess, and a
+    turned strip reaches other parts of it). A stable two-finger pinch closes along a
+    direction of locally least width; one that spans a corner or a diagonal does not."""
+    G = len(poses)
+    if not G or not frame.observed.any() or not params.turn_deg:
+        return np.zeros(G)
+    box = gr.closing_region(gr.MAX_WIDTH)
+    hx, hy, hz = (float(v) for v in box.half_extents)
+    reach = hx + hy * float(np.sin(np.radians(max(abs(a) for a in params.turn_deg))))
+    if local is None:  # (G, N, 3) frame.points in each grasp's hand frame (`score` has them)
+        local = _local(poses, frame.points)
+    near = ((np.abs(local[..., 2] - box.center[2]) <= hz) & (np.abs(local[..., 0]) <= reach)
+            & (np.abs(local[..., 1]) <= hy + reach) & frame.observed[None, :])
+    gi, ni = np.nonzero(near)
+    pts = local[gi, ni]
+
+    def across(deg: float) -> np.ndarray:
+        c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        xr = c * pts[:, 0] + s_ * pts[:, 1]
+        yr = -s_ * pts[:, 0] + c * pts[:, 1]
+        strip = (np.abs(xr) <= hx) & (np.abs(yr) <= hy)
+        lo, hi = _group_min_max(gi[strip], yr[strip], G)
+        n = np.bincount(gi[strip], minlength=G)
+        return np.where(n >= params.min_points_in_region, hi - lo, np.nan)
+
+    now = across(0.0)
+    turned = np.stack([across(d) for d in params.turn_deg])
+    with np.errstate(invalid="ignore"):
+        best = np.nanmin(np.where(np.isnan(turned), np.inf, turned), axis=0)
+    gain = np.where(np.isfinite(now) & np.isfinite(best), now - best, 0.0)
+    return np.clip(gain, 0.0, None)
+
+
+def turn_factor(gain: np.ndarray, params: AnalyticParams) -> np.ndarray:
+    """Score factor of `turn_gain`: 1 up to `turn_gain_tol`, `turn_floor` from `turn_gain_full`."""
+    span = max(params.turn_gain_full - params.turn_gain_tol, 1e-9)
+    u = np.clip((np.asarray(gain) - params.turn_gain_tol) / span, 0.0, 1.0)
+    return 1.0 - (1.0 - params.turn_floor) * u
 
 
 def _width_needed(frame: Frame, poses: np.ndarray, g: _Geometry, params: AnalyticParams) -> np.ndarray:
@@ -522,6 +579,8 @@ def score(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.n
     s = (0.2 + 0.8 * g.antipodal) * fill * centring * pref * (0.3 + 0.7 * room)
     if frame.box is not None:
         s = s * box_alignment(frame.box, poses[:, :3, 1], params)
+    elif params.turn_deg:
+        s = s * turn_factor(turn_gain(frame, poses, params, g.local), params)
     ok = (~g.collide) & (g.n_in >= params.min_points_in_region) & (need < gr.MAX_WIDTH - 0.004)
     return np.where(ok, s, 0.0), np.clip(g.width, 0.0, gr.MAX_WIDTH)
 

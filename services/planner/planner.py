@@ -428,11 +428,12 @@ class Planner:
             return  # a held choice has no fresh standoff error
         err = obs.standoff_pos_err_m + 0.1 * (obs.standoff_rot_err_rad or 0.0)
         far = obs.standoff_pos_err_m > self.task.params.at_standoff_pos_m
-        if (self._progress.update(now_ns * 1e-9, sel.key, err) and far
-                and sel.path_kind == "straight" and sel.path is not None):
+        stalled = self._progress.update(now_ns * 1e-9, sel.key, err) and far
+        if (stalled or not obs.line_reachable) and sel.path_kind == "straight" and sel.path is not None:
             self._stalled = sel.key
             self.metrics.count("approach_stalled")
-            log.info("approach stalled %.0f cm from the standoff: following the checked joint path",
+            log.info("approach %s %.0f cm from the standoff: following the checked joint path",
+                     "stalled" if stalled else "on an IK branch the grasp line cannot be walked from,",
                      100 * obs.standoff_pos_err_m)
 
     def _hold_choice(self, now_ns: int, other: Selection) -> Selection:
@@ -546,8 +547,17 @@ class Planner:
                 retreat_err = pose_error(T_hand, self.latched.standoff)[0]
             drop_err = float(np.linalg.norm(pose_to_matrix(state.ee_pose)[:3, 3] - self.drop_pose[:3, 3]))
             home_err = float(np.max(np.abs(q - self.q_home)))
+        line_reachable = True
+        if (standoff is not None and not self.task.mem.grasp_active and s_err is not None and q is not None
+                and s_err <= self.task.params.at_standoff_pos_m and r_err <= self.task.params.at_standoff_rot_rad):
+            # at the standoff: is the line walkable from here? (control walks it from the arm's
+            # configuration; the checks walked it from their IK solution of the standoff)
+            line_reachable = self.checker.grasp_line(sel.standoff, sel.grasp, sel.pushed, q) is not None
+            if not line_reachable:
+                self.metrics.count("line_unreachable_here")
         palm = None if clouds is None else clouds.palm.position
         return Observation(
+            line_reachable=line_reachable,
             now_ns=now_ns, robot_fresh=fresh["robot"], vision_fresh=vision_fresh, hand_visible=hand_visible,
             palm_position=palm, palm_stamp_ns=None if clouds is None else clouds.header.stamp_ns,
             palm_axis=None if clouds is None else tuple(pose_to_matrix(clouds.palm)[:3, 0]),

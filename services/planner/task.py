@@ -111,6 +111,10 @@ class Observation:
     home_err_rad: float | None = None
     gripper_width_m: float = 0.08
     grasped: bool = False
+    # the grasp line can be walked from the arm's own configuration, not only from the
+    # standoff's IK solution the checks used (the arm may have come to the standoff on another
+    # IK branch, from which the line meets a joint limit: control refuses it)
+    line_reachable: bool = True
 
 
 @dataclass(frozen=True)
@@ -425,6 +429,7 @@ class TaskModel:
         at_standoff = (
             obs.standoff_pos_err_m is not None and obs.standoff_pos_err_m <= p.at_standoff_pos_m
             and obs.standoff_rot_err_rad is not None and obs.standoff_rot_err_rad <= p.at_standoff_rot_rad
+            and obs.line_reachable
         )
         retreated = obs.retreat_err_m is not None and obs.retreat_err_m <= p.retreat_tol_m
         mem.retreated_holding = holding and (retreated or mem.retreated_holding)

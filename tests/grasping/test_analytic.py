@@ -251,3 +251,52 @@ def test_grasps_reaching_where_the_crop_cut_the_object_are_blocked(rng):
     # without the crop radius nothing is known to be cut
     plain = analytic.prepare_frame(kept, np.zeros((0, 3)), palm, P, rng)
     assert not analytic.reaches_past_crop(plain, np.stack([along, across]), P).any()
+
+
+def _full_box(center, half, n, rng):
+    """Points on all six faces of an axis-aligned box (the whole surface, no completion)."""
+    faces = []
+    for ax in range(3):
+        for sgn in (-1.0, 1.0):
+            p = rng.uniform(-1.0, 1.0, (n, 3)) * half
+            p[:, ax] = sgn * half[ax]
+            faces.append(p)
+    return (np.concatenate(faces) + center).astype(np.float32)
+
+
+def _pinch(center, approach, closing):
+    z = np.asarray(approach, float) / np.linalg.norm(approach)
+    y = np.asarray(closing, float) - (np.asarray(closing, float) @ z) * z
+    y /= np.linalg.norm(y)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+    T[:3, 3] = center - P.contact_depth * z
+    return T
+
+
+def test_a_pinch_turned_off_the_narrowest_direction_scores_less(rng):
+    # a toothpaste tube standing up: 4.5 cm wide (y), 2.5 cm deep (x), 14 cm tall (z)
+    half = np.array([0.0125, 0.0225, 0.07])
+    pts = _full_box(OBJ, half, 400, rng)
+    frame = analytic.Frame(points=pts, normals=np.zeros_like(pts), hand=np.zeros((0, 3)), centroid=OBJ,
+                           preferred_approach=np.array([1.0, 0.0, 0.0]), raw=pts, observed=np.ones(len(pts), bool))
+    approach = [1.0, 0.0, 0.0]
+    poses = [_pinch(OBJ, approach, [0.0, np.cos(a), np.sin(a)]) for a in np.radians([0.0, 30.0])]
+    g = analytic._geometry(frame, np.stack(poses), P)
+    assert g.width[0] == pytest.approx(0.045, abs=0.003) and g.width[1] > 0.06  # across, and the diagonal
+    gain = analytic.turn_gain(frame, np.stack(poses), P)
+    assert gain[0] < P.turn_gain_tol and gain[1] > P.turn_gain_full
+    f = analytic.turn_factor(gain, P)
+    assert f[0] == pytest.approx(1.0) and f[1] == pytest.approx(P.turn_floor)
+    s, _ = analytic.score(frame, np.stack(poses), P)
+    assert s[0] > 0 and s[1] < 0.5 * s[0]
+
+
+def test_a_pinch_across_a_cylinder_is_not_a_wedge(bottle, rng):
+    obj, hand, palm = bottle
+    frame = analytic.prepare_frame(obj, hand, palm, P, rng)
+    # the bottle stands along z at OBJ: closing across its diameter from the robot's side
+    poses = np.stack([_pinch(OBJ, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]), _pinch(OBJ, [1.0, 0.3, 0.0], [-0.3, 1.0, 0.0])])
+    g = analytic._geometry(frame, poses, P)
+    assert (g.n_in > P.min_points_in_region).all()
+    assert (analytic.turn_gain(frame, poses, P) < P.turn_gain_tol).all()

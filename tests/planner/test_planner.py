@@ -636,3 +636,24 @@ def test_a_stalled_approach_follows_the_checked_joint_path_to_its_end(planner):
     # at the end of the path the arm is at the standoff: the grasp starts
     out, t = run(planner, 1, t0=t, q=q_s)
     assert out.decision.action == "grasp" and out.command.mode == "grasp_line"
+
+
+def test_at_the_standoff_on_a_branch_the_line_cannot_be_walked_from_it_follows_the_path_first(planner, monkeypatch):
+    out, t = run(planner, 14)
+    assert out.decision.action == "approach"
+    q_s = out.selection.q_standoff
+    q_other = q_s + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.004])  # at the standoff, "another branch"
+    walk = planner.checker.grasp_line
+
+    def only_from_the_checked_solution(standoff, grasp, pushed, q, slack=0.0):
+        if np.abs(np.asarray(q) - q_s).max() > 1e-6 and np.abs(np.asarray(q) - q_other).max() < 1e-6:
+            return None  # control would refuse the line from here
+        return walk(standoff, grasp, pushed, q, slack)
+
+    monkeypatch.setattr(planner.checker, "grasp_line", only_from_the_checked_solution)
+    out, t = run(planner, 1, t0=t, q=q_other)
+    assert out.decision.action == "approach" and out.command.mode == "follow_path"
+    assert planner.metrics.counters.get("line_unreachable_here", 0) >= 1
+    np.testing.assert_allclose(np.asarray(out.command.path)[-1], q_s, atol=1e-9)
+    out, t = run(planner, 1, t0=t, q=q_s)
+    assert out.decision.action == "grasp" and out.command.mode == "grasp_line"
