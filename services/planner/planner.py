@@ -9,10 +9,14 @@ rate; it publishes what comes back. Everything between is here, so that tests an
    anything stamped more than 5 ms in the future is refused and counted);
 2. grasp selection (`select.select_grasp` with the Panda checks of `checks.RobotChecker`) while
    the robot is not executing a grasp, biased to the previous choice;
-3. the task model (`task.TaskModel`) on an `Observation` of it all;
+3. the task model (`task.TaskModel`) on an `Observation` of it all (at the standoff, whether
+   the grasp line can be walked from the arm's own configuration: `line_reachable`);
 4. the command of the chosen action, with the hand points (downsampled) and the giver's forearm
    as obstacles for control's collision policy (on the way to a standoff or the clear pose the
-   object too, `with_object_obstacles`) and a 200 ms deadline.
+   object too, `with_object_obstacles`) and a 200 ms deadline. The approach is RMPflow's
+   (`track_pose`) unless the straight joint line is blocked (a detour or an RRT), or RMPflow
+   has stalled or reached the standoff on the wrong IK branch (`progress.py`): then control
+   follows the checked joint path (`follow_path`).
 
 The grasp the robot commits to is frozen when the grasp starts (control's grasp_line is open
 loop): its pushed-in pose is the grasp_line target and its standoff the retreat pose, also the
