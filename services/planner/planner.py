@@ -33,9 +33,9 @@ import numpy as np
 from common import messages as m
 from common.geometry import matrix_to_pose, pose_to_matrix
 from common.robot.gripper import HAND_TCP_OFFSET
+from common.robot.paths import densify
 from services.planner.config import PlannerConfig
 from services.planner.checks import RobotChecker
-from common.robot.paths import densify
 from services.planner.progress import ApproachProgress
 from services.planner.select import Selection, clear_pose, pose_error, select_grasp
 from services.planner.task import Decision, Observation, TaskModel
