@@ -412,16 +412,23 @@ class Planner:
         """Latch a stalled approach onto its checked straight joint path (`progress.py`), and
         release it once the arm is at the path's end (RMPflow takes the last centimetres) or the
         choice changes."""
-        approaching = (decision.action == "approach" and sel is not None and sel.found
-                       and obs.standoff_pos_err_m is not None)
-        if not approaching:
-            if decision.action != "approach":
-                self._progress.reset()
-                self._stalled = None
-            return
-        if self._stalled is not None and self._stalled != sel.key:
+        if decision.action != "approach":
+            self._progress.reset()
             self._stalled = None
+            return
+        if self._stalled is not None and (sel is None or not sel.found or sel.key != self._stalled
+                                          or sel.path_kind != "straight"):
+            # another choice, or this tick's checks did not pass the straight line from here
+            # (the hand moved; the choice is only held): back to RMPflow, which avoids the hand
+            # points as it goes (a joint path does not), or to the detour or RRT logic
+            self._stalled, self._follow = None, None
+            self._progress.reset()
+            return
+        if sel is None or not sel.found or obs.standoff_pos_err_m is None:
+            return
         if self._stalled is not None:
+            # still straight from where the arm is now, which lies on the path it follows: the
+            # rest of that path is the line this tick's checks passed
             done = (q is not None and self._follow is not None and self._follow[0] == self._stalled
                     and float(np.max(np.abs(q - self._follow[1][-1]))) < 0.02)
             if done:

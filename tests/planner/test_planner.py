@@ -634,8 +634,18 @@ def test_a_stalled_approach_follows_the_checked_joint_path_to_its_end(planner):
     out2, t = run(planner, 1, t0=t)
     np.testing.assert_array_equal(np.asarray(out2.command.path), path)
     # at the end of the path the arm is at the standoff: the grasp starts
-    out, t = run(planner, 1, t0=t, q=q_s)
-    assert out.decision.action == "grasp" and out.command.mode == "grasp_line"
+    out3, _ = run(planner, 1, t0=t, q=q_s)
+    assert out3.decision.action == "grasp" and out3.command.mode == "grasp_line"
+
+
+def test_a_stalled_approach_whose_straight_line_is_blocked_goes_back_to_rmpflow(planner, monkeypatch):
+    out, t = run(planner, 14 + 24)
+    assert out.command.mode == "follow_path" and planner._stalled is not None
+    # the hand moved: this tick's checks find no straight line from here (no detour, no RRT)
+    monkeypatch.setattr(planner.checker, "straight_path", lambda q_goal, slack=0.0: None)
+    monkeypatch.setattr(planner.checker, "rrt_path", lambda q_goal, slack=0.0: None)
+    out, t = run(planner, 1, t0=t)
+    assert out.command.mode != "follow_path" and planner._stalled is None
 
 
 def test_at_the_standoff_on_a_branch_the_line_cannot_be_walked_from_it_follows_the_path_first(planner, monkeypatch):
