@@ -113,6 +113,7 @@ class AnalyticParams:
     turn_gain_full: float = 0.015
     turn_floor: float = 0.2
     box_samples: int = 48           # `box_pinches` per sampling call
+    box_object_margin: float = 0.004  # object_margin for a fitted box
     box_tilt: float = 0.4           # rad, approach tilt about the closing axis
     # hand-frame z of the box face the fingers reach over (the palm's front is at 0.0584; the
     # object margin keeps it 6 mm further): the pads overlap the box by 11..4.8 cm - this
@@ -472,7 +473,9 @@ def _group_min_max(g: np.ndarray, v: np.ndarray, G: int) -> tuple[np.ndarray, np
 def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geometry:
     G = len(poses)
     local = _local(poses, frame.points)                              # (G, N, 3)
-    m, corr = params.object_margin, params.approach_corridor
+    # a fitted box's faces are measured planes, not a silhouette: less margin (`box_object_margin`)
+    m = params.object_margin if frame.box is None else params.box_object_margin
+    corr = params.approach_corridor
     # collisions on the full (G, N) grid, then everything else on the few points that lie
     # between the fingers (sparse)
     box = gr.closing_region(gr.MAX_WIDTH)

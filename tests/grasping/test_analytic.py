@@ -300,3 +300,17 @@ def test_a_pinch_across_a_cylinder_is_not_a_wedge(bottle, rng):
     g = analytic._geometry(frame, poses, P)
     assert (g.n_in > P.min_points_in_region).all()
     assert (analytic.turn_gain(frame, poses, P) < P.turn_gain_tol).all()
+
+
+def test_a_fitted_box_with_6_mm_to_spare_on_each_side_is_pinched(rng):
+    # a food container 17 x 6.9 x 12 cm: 5.5 mm of room beside each pad across its thin side,
+    # under the 6 mm object margin of a cloud, over the 4 mm of a fitted box's measured faces
+    pts, R, c, half = _turned_box(rng, half=(0.085, 0.0345, 0.06), noise=0.001)
+    thin = R[:, 1]
+    for margin, holds in ((0.004, True), (0.0065, False)):
+        params = analytic.AnalyticParams(box_object_margin=margin)
+        frame = analytic.prepare_frame(pts, np.zeros((0, 3)), None, params, np.random.default_rng(1))
+        assert frame.box is not None
+        p, s, _ = analytic.sample(frame, 30, np.random.default_rng(2), params)
+        across = len(p) > 0 and np.mean(np.abs(p[:, :3, 1] @ thin) > 0.98) > 0.5
+        assert across == holds, (margin, len(p))
