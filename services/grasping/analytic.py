@@ -21,6 +21,8 @@ Method (numpy + scipy's KD-tree; no training):
   explain the cloud): closing along a box axis that fits the opening, from the faces around
   it; the box's unseen faces replace the mirrored back, and pinches off the box's axes
   (wedges across an edge) score less;
+- on any other object, a pinch that a turn of 25 degrees about the approach would make narrower
+  across the pads (it spans a corner or a diagonal: `turn_gain`) scores less;
 - for each antipodal or tangent contact, grasp frames with y = a (Franka's closing axis) and
   several approach directions z around a, the first one as close as possible to the preferred
   approach: from the robot's side and not from behind the human hand;
@@ -113,10 +115,12 @@ class AnalyticParams:
     turn_gain_full: float = 0.015
     turn_floor: float = 0.2
     box_samples: int = 48           # `box_pinches` per sampling call
-    box_object_margin: float = 0.004  # object_margin for a fitted box
+    # object_margin for a fitted box: its faces are measured planes (medians of their points),
+    # not a silhouette (the plastic container fits the opening with 6 mm to spare a side)
+    box_object_margin: float = 0.004
     box_tilt: float = 0.4           # rad, approach tilt about the closing axis
     # hand-frame z of the box face the fingers reach over (the palm's front is at 0.0584; the
-    # object margin keeps it 6 mm further): the pads overlap the box by 11..4.8 cm - this
+    # box margin keeps it 4 mm further): the pads overlap the box by 11..4.8 cm - this
     box_grasp_depth: tuple[float, float] = (0.066, 0.08)
 
 
@@ -539,8 +543,7 @@ def turn_gain(frame: Frame, poses: np.ndarray, params: AnalyticParams,
 
     now = across(0.0)
     turned = np.stack([across(d) for d in params.turn_deg])
-    with np.errstate(invalid="ignore"):
-        best = np.nanmin(np.where(np.isnan(turned), np.inf, turned), axis=0)
+    best = np.where(np.isnan(turned), np.inf, turned).min(axis=0)
     gain = np.where(np.isfinite(now) & np.isfinite(best), now - best, 0.0)
     return np.clip(gain, 0.0, None)
 
