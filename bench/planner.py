@@ -231,10 +231,11 @@ def robot_state(q: np.ndarray, stamp_ns: int, kin) -> m.RobotState:
 
 
 def oracle_feasible(planner: Planner, grasps: m.GraspSet, clouds: m.HandObjectClouds, q: np.ndarray,
-                    rng) -> bool:
+                    rng, rejected: dict[str, int] | None = None) -> bool:
     """Is any candidate feasible? Every candidate, IK from 4 seeds (100 iterations each), RRT
     allowed for each, no tick time budget (the planner's 40 ms budget used to end the oracle's
-    own search too, so scenes it had not finished counted as infeasible)."""
+    own search too, so scenes it had not finished counted as infeasible). ``rejected``, when
+    given, gets the first search's rejections by reason added to it."""
     cfg = planner.config
     p = CheckParams(**{**cfg.checks.model_dump(), "max_checked": 10_000, "max_rrt_per_tick": 10_000,
                        "rrt_time_s": 0.2, "tick_budget_s": 1e9, "ik_iters": 100})
@@ -248,8 +249,12 @@ def oracle_feasible(planner: Planner, grasps: m.GraspSet, clouds: m.HandObjectCl
     for attempt in range(4):
         if attempt:
             chk._seeds = {cands.key(i): planner.kin.limits.clip(q + rng.normal(0, 0.6, 7)) for i in range(len(cands))}
-        if chk.check(cands, order).feasible is not None:
+        report = chk.check(cands, order)
+        if report.feasible is not None:
             return True
+        if attempt == 0 and rejected is not None:
+            for reason, n in report.rejected.items():
+                rejected[reason] = rejected.get(reason, 0) + int(n)
     return False
 
 

@@ -11,8 +11,9 @@ frame's grasp set through the planner's feasibility oracle (bench/planner.py: ev
 IK from four seeds, no tick budget) on the robot configuration recorded then.
 
 Prints one JSON object: per source (``default``, ``truth``), the frames with clouds, with grasps,
-and with a feasible grasp, the median object points, and the checks' rejections summed over the
-frames (a candidate is counted once per frame, under the first check it fails). When ``truth``
+and with a feasible grasp, the median object points, and the oracle's rejections (its first
+search) summed over the infeasible frames (a candidate is counted once per frame, under the
+first check it fails). When ``truth``
 finds no feasible grasp either, the segmentation is not what stops the episode.
 """
 
@@ -55,10 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     from services.perception.pipeline import Extractor, TipFilter
     from services.perception.segment import Segmenter, make_segmenter
     from services.perception.service import robot_distance_model
-    from services.planner.checks import CheckParams, RobotChecker
     from services.planner.config import PlannerConfig
-    from services.planner.planner import Planner, check_points
-    from services.planner.select import grasp_cost, make_candidates
+    from services.planner.planner import Planner
 
     class TruthSegmenter(Segmenter):
         """The sim's hand labels of the crop's region, at the crop's resolution."""
@@ -87,8 +86,6 @@ def main(argv: list[str] | None = None) -> int:
     }
     grasping = {k: pipeline_from_config(GraspingConfig()) for k in sources}
     planner = Planner(PlannerConfig())
-    pc = planner.config
-    exhaustive = CheckParams(**{**pc.checks.model_dump(), "max_checked": 10_000, "tick_budget_s": 1e9})
     rng = np.random.default_rng(0)
     out = {k: {"frames": 0, "with_clouds": 0, "with_grasps": 0, "feasible": 0, "object_points": [],
                "rejected": {}} for k in sources}
@@ -114,15 +111,8 @@ def main(argv: list[str] | None = None) -> int:
                             ids=st.ids[:n], widths=st.widths[:n].astype(np.float32))
             cl = m.HandObjectClouds(header=stamp, hand_points=res.hand_points, object_points=res.object_points,
                                     palm=matrix_to_pose(res.palm_base), crop_radius_m=cfg.crop.radius_m)
-            if planner_bench.oracle_feasible(planner, gs, cl, q, rng):
+            if planner_bench.oracle_feasible(planner, gs, cl, q, rng, rejected=row["rejected"]):
                 row["feasible"] += 1
-                continue
-            chk = RobotChecker(exhaustive, kin=planner.kin, spheres=planner.checker.spheres)
-            chk.update(q, check_points(cl, pc))
-            cands = make_candidates(np.asarray(gs.poses), np.asarray(gs.scores), np.asarray(gs.ids), planner.weights)
-            order = np.argsort(grasp_cost(cands.standoff, cands.score, None, planner.home_hand, planner.weights))
-            for reason, k in chk.check(cands, order).rejected.items():
-                row["rejected"][reason] = row["rejected"].get(reason, 0) + int(k)
     for row in out.values():
         pts = row.pop("object_points")
         row["object_points_p50"] = int(np.median(pts)) if pts else 0

@@ -435,8 +435,7 @@ class Planner:
                 self._stalled, self._follow = None, None
                 self._progress.reset()
             return
-        if self.held:
-            return  # a held choice has no fresh standoff error
+        # (a held choice has no standoff error: it returned above)
         err = obs.standoff_pos_err_m + 0.1 * (obs.standoff_rot_err_rad or 0.0)
         far = obs.standoff_pos_err_m > self.task.params.at_standoff_pos_m
         stalled = self._progress.update(now_ns * 1e-9, sel.key, err) and far
