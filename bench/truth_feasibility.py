@@ -43,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("recording", type=Path, help="MCAP recorded with sim/truth")
     ap.add_argument("--every", type=int, default=8, help="use every k-th frame with truth (default 8)")
     ap.add_argument("--frames", type=int, default=24, help="at most this many frames (default 24)")
+    ap.add_argument("--crop", action="append", default=[], metavar="KEY=VALUE",
+                    help="perception crop setting for both sources, e.g. --crop hole_fill=false (repeatable)")
     args = ap.parse_args(argv)
 
     import torch
@@ -77,6 +79,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.recording}: no frames with sim/truth (record with `handover sim --truth`)", file=sys.stderr)
         return 2
     cfg = PerceptionConfig()
+    if args.crop:
+        sets = dict(kv.split("=", 1) for kv in args.crop)
+        cfg = cfg.model_copy(update={"crop": cfg.crop.model_validate({**cfg.crop.model_dump(), **sets})})
     truth = TruthSegmenter()
     dist = robot_distance_model()
     sources = {

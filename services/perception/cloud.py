@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from common import messages as m
@@ -150,6 +151,33 @@ def flying_pixels(depth_m: np.ndarray, jump_m: float, rel: float) -> np.ndarray:
     return out & (d > 0.0)
 
 
+def fill_holes(depth_m: np.ndarray, missing: np.ndarray, window: int, min_valid: int, max_std_m: float) -> np.ndarray:
+    """Depth with the missing readings of sparsely seen surfaces filled in; the input is unchanged.
+
+    Dark surfaces return little infrared, so the camera keeps only a scattered few of their
+    readings (the paper's first failure case: a black mug or pen gives no object points). A
+    missing pixel (``missing``: the camera gave no reading, not "out of the crop's range") takes
+    the mean depth of the valid readings in the ``window`` x ``window`` cells around it when
+    there are at least ``min_valid`` of them and their standard deviation is at most
+    ``max_std_m``: one surface seen through holes. Where the window spans two surfaces (the
+    object's edge against the hand or the background) the spread is large and nothing is filled,
+    so no point is invented between surfaces. Box filters: O(pixels), whatever the window."""
+    d = depth_m.astype(np.float32, copy=True)
+    valid = (d > 0.0).astype(np.float32)
+    if window < 2 or not missing.any() or not valid.any():
+        return d
+    k = (int(window), int(window))
+    n = cv2.boxFilter(valid, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    s1 = cv2.boxFilter(d, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    s2 = cv2.boxFilter(d * d, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    cnt = np.maximum(n, 1.0)
+    mean = s1 / cnt
+    var = np.maximum(s2 / cnt - mean * mean, 0.0)
+    fill = missing & (n >= min_valid) & (var <= np.float32(max_std_m) ** 2)
+    d[fill] = mean[fill]
+    return d
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(4, 4) transform applied to (N, 3) points, float32 out."""
     R = T[:3, :3].astype(np.float32)
@@ -182,6 +210,16 @@ class Crop:
     valid_in_roi: int  # valid depth readings in the ROI (before the sphere test)
     flying: int  # readings dropped as flying pixels
     depth_m: np.ndarray  # (h, w) float32 depth of the ROI, 0 where invalid, flying or out of range
+    filled: int = 0  # missing readings filled by `fill_holes` (before the flying-pixel test)
+
+
+@dataclass(frozen=True)
+class HoleFill:
+    """`fill_holes`' parameters (window and count in ROI cells)."""
+
+    window: int = 7
+    min_valid: int = 4
+    max_std_m: float = 0.004
 
 
 def crop_sphere(
@@ -195,20 +233,26 @@ def crop_sphere(
     flying_jump_m: float | None = None,
     flying_rel: float = 0.0,
     max_side: int | None = None,
+    hole_fill: HoleFill | None = None,
 ) -> Crop | None:
     """Points of the depth image within ``radius`` of ``center`` (camera frame); None off-image.
 
-    Only the ROI of the sphere is read (every ``roi.step`` pixels, see `sphere_roi`). Flying
-    pixels are removed first when ``flying_jump_m`` is given.
+    Only the ROI of the sphere is read (every ``roi.step`` pixels, see `sphere_roi`). Holes of
+    sparsely seen surfaces are filled first when ``hole_fill`` is given (`fill_holes`), then
+    flying pixels are removed when ``flying_jump_m`` is given.
     """
     roi = sphere_roi(center, radius, cam, max_side=max_side)
     if roi is None:
         return None
     c = np.asarray(center, dtype=np.float32)
     # Depth outside the sphere's z-range can never be inside it: mask it before backprojecting.
-    d = depth_to_meters(
-        depth_mm[roi.slices], max(min_depth_m, float(c[2]) - radius - 0.05), min(max_depth_m, float(c[2]) + radius + 0.05)
-    )
+    raw = depth_mm[roi.slices]
+    d = depth_to_meters(raw, max(min_depth_m, float(c[2]) - radius - 0.05), min(max_depth_m, float(c[2]) + radius + 0.05))
+    n_filled = 0
+    if hole_fill is not None:
+        before = d > 0.0
+        d = fill_holes(d, raw == 0, hole_fill.window, hole_fill.min_valid, hole_fill.max_std_m)
+        n_filled = int((d > 0.0).sum() - before.sum())
     valid = d > 0.0
     n_flying = 0
     if flying_jump_m is not None:
@@ -229,6 +273,7 @@ def crop_sphere(
         valid_in_roi=int(valid.sum()),
         flying=n_flying,
         depth_m=d,
+        filled=n_filled,
     )
 
 

@@ -28,6 +28,14 @@ class CropConfig(BaseModel):
     flying_filter: bool = True
     flying_jump_m: float = Field(default=0.02, ge=0.0, description="absolute depth jump that marks a flying pixel")
     flying_rel: float = Field(default=0.02, ge=0.0, description="relative depth jump (fraction of depth) for flying pixels")
+    hole_fill: bool = Field(
+        default=True,
+        description="fill missing depth on sparsely seen surfaces (dark ones keep only scattered readings) from the "
+                    "mean of their valid neighbours where those agree (cloud.fill_holes); false = the paper's raw depth")
+    hole_fill_window: int = Field(default=7, ge=2, le=31, description="hole filling's window, in ROI cells")
+    hole_fill_min_valid: int = Field(default=4, ge=1, description="valid readings the window needs to fill a hole")
+    hole_fill_max_std_m: float = Field(
+        default=0.004, ge=0.0, description="their largest standard deviation: above it the window spans two surfaces")
     voxel_m: float = Field(default=0.004, ge=0.0, description="voxel size of the published clouds; 0 keeps every point")
     min_depth_points: int = Field(default=50, ge=1, description="fewer valid points in the crop: reason no_depth")
     min_object_points: int = Field(default=30, ge=1, description="fewer object points: reason no_object_points")

@@ -6,9 +6,9 @@ decoded messages, the bench and the tools call it directly. Steps, each in `clou
 
 1. check the frame (sizes, intrinsics) -> ``bad_frame`` reasons;
 2. the palm keypoint (camera frame) -> ``no_palm`` when untracked or unsure;
-3. crop the depth within r of the palm, on the ROI the crop sphere projects to, dropping flying
-   pixels -> ``no_depth`` when too few points remain (dark or shiny surfaces: the paper's
-   first failure case);
+3. crop the depth within r of the palm, on the ROI the crop sphere projects to, filling the
+   holes of sparsely seen (dark) surfaces and dropping flying pixels -> ``no_depth`` when too
+   few points remain (dark or shiny surfaces: the paper's first failure case);
 4. segment the hand in the ROI and label each cropped point hand or object;
 5. move the points to base, drop the robot's own points (the gripper enters the crop during the
    approach and must never be taken for the object), voxel-downsample;
@@ -32,6 +32,7 @@ from common import messages as m
 from common.geometry import pose_to_matrix
 from services.perception.cloud import (
     CameraModel,
+    HoleFill,
     Roi,
     crop_sphere,
     label_points,
@@ -223,6 +224,7 @@ class Extractor:
         crop = crop_sphere(
             frame.depth, cam, kp["palm"], c.radius_m, min_depth_m=c.min_depth_m, max_depth_m=c.max_depth_m,
             flying_jump_m=c.flying_jump_m if c.flying_filter else None, flying_rel=c.flying_rel, max_side=c.max_roi_side,
+            hole_fill=HoleFill(c.hole_fill_window, c.hole_fill_min_valid, c.hole_fill_max_std_m) if c.hole_fill else None,
         )
         if crop is None:
             return CloudResult("no_palm", detail="palm crop sphere is off the image")

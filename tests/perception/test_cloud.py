@@ -14,7 +14,9 @@ from services.perception.cloud import (
     CameraModel,
     backproject,
     crop_sphere,
+    HoleFill,
     depth_to_meters,
+    fill_holes,
     flying_pixels,
     label_points,
     project,
@@ -99,6 +101,49 @@ def test_flying_pixels_between_surfaces_are_removed_and_edges_kept():
     assert fly[5, 10] and fly[12, 15]
     assert not fly[:, 9].any()  # the foreground's own edge column stays
     assert not fly[:, :9].any() and fly.sum() == 2
+
+
+def test_fill_holes_fills_a_sparsely_seen_surface_and_nothing_between_surfaces():
+    rng = np.random.default_rng(0)
+    d = np.zeros((60, 80), np.float32)
+    d[:, :40] = 0.70 + rng.normal(0, 0.001, (60, 40))          # the hand: every reading
+    dark = 0.75 + rng.normal(0, 0.001, (60, 40))               # a dark object 5 cm behind it
+    seen = rng.random((60, 40)) < 0.15                          # 15 % of its readings survive
+    d[:, 40:] = np.where(seen, dark, 0.0)
+    out = fill_holes(d, d == 0, window=7, min_valid=4, max_std_m=0.004)
+    obj = out[:, 44:]
+    assert (obj > 0).mean() > 0.85                              # the dark surface is dense again
+    assert np.abs(obj[obj > 0] - 0.75).max() < 0.004            # at its own depth
+    assert (out[:, :40] == d[:, :40]).all()                     # readings are never changed
+    # at the edge the window spans both surfaces (5 cm apart): nothing invented between them
+    edge = out[:, 40:42]
+    assert not ((edge > 0.705) & (edge < 0.745)).any()
+    # "missing" is the camera's: a reading out of the crop's range is not filled
+    assert (fill_holes(d, np.zeros_like(d, bool), 7, 4, 0.004) == d).all()
+
+
+def test_crop_with_hole_fill_keeps_a_dark_object_that_flying_pixels_would_erase():
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene)
+    palm = scene.keypoints["palm"]
+    dark = frame.depth.copy()
+    rng = np.random.default_rng(1)
+    dark[(lab == syn.OBJECT) & (rng.random(dark.shape) < 0.85)] = 0  # 15 % of the object's readings
+    args = dict(flying_jump_m=0.02, flying_rel=0.02)
+    full, raw = crop_sphere(frame.depth, CAM, palm, 0.2, **args), crop_sphere(dark, CAM, palm, 0.2, **args)
+    filled = crop_sphere(dark, CAM, palm, 0.2, hole_fill=HoleFill(), **args)
+
+    def n_object(c):
+        rows, cols = c.pixels.T
+        return int((lab[rows + c.roi.y0, cols + c.roi.x0] == syn.OBJECT).sum())
+
+    assert n_object(raw) < 0.1 * n_object(full)        # isolated readings count as flying pixels
+    assert n_object(filled) > 0.8 * n_object(full) and filled.filled > 0
+    # filled points sit on the object's own surface (within 1 cm of the full frame's depth)
+    rows, cols = filled.pixels.T
+    on_obj = lab[rows + filled.roi.y0, cols + filled.roi.x0] == syn.OBJECT
+    truth = backproject(depth_to_meters(frame.depth), CAM)[rows + filled.roi.y0, cols + filled.roi.x0]
+    assert np.abs(filled.points[on_obj, 2] - truth[on_obj, 2]).max() < 0.01
 
 
 def test_voxel_downsample_means_per_voxel():
