@@ -240,7 +240,7 @@ def oracle_feasible(planner: Planner, grasps: m.GraspSet, clouds: m.HandObjectCl
     p = CheckParams(**{**cfg.checks.model_dump(), "max_checked": 10_000, "max_rrt_per_tick": 10_000,
                        "rrt_time_s": 0.2, "tick_budget_s": 1e9, "ik_iters": 100})
     chk = RobotChecker(p, kin=planner.kin, spheres=planner.checker.spheres)
-    from services.planner.planner import check_points
+    from services.planner.obstacles import check_points
 
     chk.update(q, check_points(clouds, cfg))  # the hand and the forearm, as the planner sees them
     w = planner.weights

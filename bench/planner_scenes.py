@@ -110,7 +110,7 @@ def extract_scenes(paths: list[Path], out: Path, n_scenes: int = 40, seq_s: floa
       presented pairs with at least ``min_hand_points`` hand points, the gripper open and the set's
       clouds younger than 0.8 of the vision deadline at the set's stamp.
     """
-    from services.planner.planner import subsample
+    from services.planner.obstacles import subsample
 
     cfg = PlannerConfig()
     max_hand = max_hand or cfg.max_check_points

@@ -357,7 +357,7 @@ def test_paper_mode_ik_one_at_a_time_finds_the_same_scene_feasible():
 
 
 def test_push_stops_short_of_the_object_reaching_the_palm():
-    from services.planner.planner import limit_push
+    from services.planner.obstacles import limit_push
 
     grasp = np.eye(4)
     pushed = grasp.copy()
@@ -379,7 +379,7 @@ def test_push_stops_short_of_the_object_reaching_the_palm():
 
 
 def test_a_grasp_too_deep_for_the_palm_backs_off_while_the_pads_still_hold():
-    from services.planner.planner import limit_push
+    from services.planner.obstacles import limit_push
 
     grasp = np.eye(4)
     pushed = grasp.copy()
@@ -453,7 +453,7 @@ def test_a_thumb_between_the_fingers_rejects_the_grasp(shared_checker):
 
 
 def test_push_stops_short_of_the_givers_palm():
-    from services.planner.planner import limit_push_at_palm
+    from services.planner.obstacles import limit_push_at_palm
 
     grasp = np.eye(4)
     pushed = grasp.copy()
@@ -474,7 +474,7 @@ def test_the_forearm_behind_the_palm_is_an_obstacle(planner):
     """The camera's crop leaves the forearm out: the planner adds it behind the palm (along the
     palm frame's -x) to the points its checks and control's collision policy keep clear of."""
     from common.geometry import make_transform
-    from services.planner.planner import forearm_points
+    from services.planner.obstacles import forearm_points
 
     palm = make_transform(np.diag([-1.0, -1.0, 1.0]), [0.69, 0.0, 0.38])  # the giver at +x
     pts = forearm_points(palm, 0.06, 0.34, 0.04)
@@ -492,7 +492,7 @@ def test_the_givers_palm_is_a_sphere_of_points_about_the_palm_keypoint(planner):
     """The palm holds the object from behind, mostly unseen: a sphere of points about the palm
     keypoint joins the giver's unseen parts (and so the checks and control's obstacles)."""
     from common.geometry import pose_to_matrix
-    from services.planner.planner import giver_arm_points, palm_points
+    from services.planner.obstacles import giver_arm_points, palm_points
 
     c = scene.clouds(T0)
     centre = np.asarray(c.palm.position)
@@ -511,7 +511,7 @@ def test_the_forearm_is_every_recent_frames_cylinder(planner):
     """The forearm's direction comes from two noisy keypoints: the planner keeps the cylinders of
     the last forearm_history_s that point elsewhere, and forgets older ones."""
     from common.geometry import matrix_to_pose, pose_to_matrix
-    from services.planner.planner import giver_arm_points
+    from services.planner.obstacles import giver_arm_points
 
     cfg = planner.config
     flat = scene.clouds(T0)
@@ -582,7 +582,7 @@ def test_a_grasp_that_closed_on_nothing_is_not_tried_again_while_the_hand_stays(
 
 def test_object_points_are_obstacles_on_the_way_and_not_at_the_standoff():
     from common.geometry import make_transform
-    from services.planner.planner import with_object_obstacles
+    from services.planner.obstacles import with_object_obstacles
 
     hand = np.zeros((5, 3), np.float32)
     obj = np.random.default_rng(0).normal([0.6, 0.0, 0.4], 0.03, (900, 3)).astype(np.float32)
