@@ -38,7 +38,7 @@ from common import codec
 from common import messages as m
 from common.bus import Bus
 from common.errors import DecodeError, RecordingError
-from common.keys import ACTUATING, Keys, message_type
+from common.keys import ACTUATING, message_type
 
 log = logging.getLogger(__name__)
 

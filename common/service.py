@@ -29,7 +29,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from common import messages as m
-from common.bus import Bus, Subscription
+from common.bus import Bus
 from common.clock import Clock, Rate, SimClock, WallClock
 from common.errors import ConfigError, HandoverError
 

@@ -30,7 +30,6 @@ Clouds are centred on their mean; training rotates cloud and grasps together at 
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
