@@ -302,6 +302,13 @@ class Stack:
         self.latency_wall_ms: list[float] = []
         self._lock = threading.Lock()
         names = list(self.PIPELINE)
+        # Two stacks on one cell share every key: each sim's episode events, frames and commands
+        # reach the other's services (seen: a demo started beside another judged the other's
+        # object). Refuse rather than mix them.
+        running = sorted(set(bus.live_services(timeout=1.0)) & {*names, "sim", "recorder"})
+        if running:
+            raise RuntimeError(f"services already running on handover/{bus.keys.cell}: {', '.join(running)}; "
+                               "stop them or pick another cell with --cell")
         if record is not None:
             keys = ["--keys", *record_keys] if record_keys else []
             self.sup.add("recorder", [sys.executable, "-m", "common.cli", "record", "-o", str(record), *keys],

@@ -114,6 +114,21 @@ class AnalyticParams:
     turn_gain_tol: float = 0.004
     turn_gain_full: float = 0.015
     turn_floor: float = 0.2
+    # Pinches that squeeze the object out (`_Geometry.expel`): where the surface at the pads'
+    # contacts slopes back toward the palm (the object is wider further out, as a cylinder
+    # pinched on a chord in front of its axis), the squeeze pushes the object out along the
+    # approach, and friction alone keeps it once the giver lets go (seen: a pump bottle pinched
+    # on a 5.9 cm chord of its 7 cm body and a plastic container, out of the pads 0.3 s after the
+    # release). Score times 1 up to `expel_deg_tol` of slope, `expel_floor` from `expel_deg_full`.
+    # The ends are the points within 3 mm of the extent's ends: at a silhouette where only the
+    # seen half of a 7 cm cylinder lies (the mirror leaves out the rim), their mean normal
+    # slopes back by 16 degrees with the axis between the pads (`tol` is above that).
+    expel_deg_tol: float = 22.0
+    expel_deg_full: float = 38.0
+    expel_floor: float = 0.3
+    # Under this width the ends' normals are noise (PCA on a 2 mm-noisy strip of a spoon's or a
+    # fork's handle points anywhere; with the slope test on, the spoon's top-10 fell 0.8 -> 0.2)
+    expel_min_width: float = 0.02
     box_samples: int = 48           # `box_pinches` per sampling call
     # object_margin for a fitted box: its faces are measured planes (medians of their points),
     # not a silhouette (the plastic container fits the opening with 6 mm to spare a side)
@@ -461,6 +476,10 @@ class _Geometry:
     yc: np.ndarray        # middle of their extent along y
     zc: np.ndarray
     antipodal: np.ndarray  # mean |n . y| of the points at either end of the pinch
+    # mean over the pinch's two ends of max(0, -n . z): the sine of the angle by which the
+    # surface there slopes back toward the palm (every point, the mirrored back too: the far
+    # end along a closing axis that looks along the view is only there)
+    expel: np.ndarray
     local: np.ndarray | None = None  # (G, N, 3) the frame's points in each grasp's hand frame
 
 
@@ -507,7 +526,14 @@ def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geome
     hi = ly[ins] > ymax[g_in] - 0.004
     a_lo = np.bincount(g_in[lo], weights=ny[lo], minlength=G) / np.maximum(np.bincount(g_in[lo], minlength=G), 1)
     a_hi = np.bincount(g_in[hi], weights=ny[hi], minlength=G) / np.maximum(np.bincount(g_in[hi], minlength=G), 1)
-    return _Geometry(collide, n_in, width, xc, yc, zc, 0.5 * (a_lo + a_hi), local)
+    # the slope at each end of the full extent (observed or mirrored)
+    nz = np.einsum("si,si->s", frame.normals[ni], poses[gi, :3, 2])
+    e_lo, e_hi = ly < w_lo[gi] + 0.003, ly > w_hi[gi] - 0.003
+    z_lo = np.bincount(gi[e_lo], weights=nz[e_lo], minlength=G) / np.maximum(np.bincount(gi[e_lo], minlength=G), 1)
+    z_hi = np.bincount(gi[e_hi], weights=nz[e_hi], minlength=G) / np.maximum(np.bincount(gi[e_hi], minlength=G), 1)
+    expel = 0.5 * (np.clip(-z_lo, 0.0, 1.0) + np.clip(-z_hi, 0.0, 1.0))
+    expel = np.where(width >= params.expel_min_width, expel, 0.0)
+    return _Geometry(collide, n_in, width, xc, yc, zc, 0.5 * (a_lo + a_hi), expel, local)
 
 
 def turn_gain(frame: Frame, poses: np.ndarray, params: AnalyticParams,
@@ -548,11 +574,21 @@ def turn_gain(frame: Frame, poses: np.ndarray, params: AnalyticParams,
     return np.clip(gain, 0.0, None)
 
 
+def _ramp(gain: np.ndarray, tol: float, full: float, floor: float) -> np.ndarray:
+    """1 up to `tol`, falling linearly to `floor` at `full` and beyond."""
+    u = np.clip((np.asarray(gain) - tol) / max(full - tol, 1e-9), 0.0, 1.0)
+    return 1.0 - (1.0 - floor) * u
+
+
 def turn_factor(gain: np.ndarray, params: AnalyticParams) -> np.ndarray:
     """Score factor of `turn_gain`: 1 up to `turn_gain_tol`, `turn_floor` from `turn_gain_full`."""
-    span = max(params.turn_gain_full - params.turn_gain_tol, 1e-9)
-    u = np.clip((np.asarray(gain) - params.turn_gain_tol) / span, 0.0, 1.0)
-    return 1.0 - (1.0 - params.turn_floor) * u
+    return _ramp(gain, params.turn_gain_tol, params.turn_gain_full, params.turn_floor)
+
+
+def expel_factor(expel: np.ndarray, params: AnalyticParams) -> np.ndarray:
+    """Score factor of `_Geometry.expel`: 1 up to `expel_deg_tol`, `expel_floor` from `expel_deg_full`."""
+    return _ramp(expel, np.sin(np.radians(params.expel_deg_tol)), np.sin(np.radians(params.expel_deg_full)),
+                 params.expel_floor)
 
 
 def _width_needed(frame: Frame, poses: np.ndarray, g: _Geometry, params: AnalyticParams) -> np.ndarray:
@@ -587,6 +623,8 @@ def score(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.n
         s = s * box_alignment(frame.box, poses[:, :3, 1], params)
     elif params.turn_deg:
         s = s * turn_factor(turn_gain(frame, poses, params, g.local), params)
+    if params.expel_deg_full:
+        s = s * expel_factor(g.expel, params)
     ok = (~g.collide) & (g.n_in >= params.min_points_in_region) & (need < gr.MAX_WIDTH - 0.004)
     return np.where(ok, s, 0.0), np.clip(g.width, 0.0, gr.MAX_WIDTH)
 

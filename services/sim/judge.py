@@ -55,6 +55,9 @@ class JudgeEvent:
     flags: tuple[str, ...] = ()
     time_to_handover_s: float | None = None
     attempts: int = 0
+    # why a release or a drop happened, for the log ("pads", "robot_contact"; a drop: what the
+    # pads were touching and how long after the release it fell)
+    cause: str = ""
 
 
 @dataclass
@@ -69,6 +72,8 @@ class Judge:
     ended: bool = False
     success: bool | None = None
     release_due: bool = False
+    release_cause: str = ""  # pads | robot_contact (HandoverSim's second trigger)
+    drop_cause: str = ""
     _pads_since: float | None = None
     _other_since: float | None = None
     _goal_since: float | None = None
@@ -98,6 +103,10 @@ class Judge:
         if not self.bare_hand:
             self._update_release(t, c, human_holds, events)
             if not human_holds and not c.both_pads and (c.object_support or c.object_z < TABLE_TOP_Z - 0.01):
+                if "drop" not in self.flags:
+                    pads = "one pad" if (c.left_pad_object or c.right_pad_object) else "no pad"
+                    after = "" if self.t_released is None else f" {t - self.t_released:.2f} s after the release"
+                    self.drop_cause = f"{pads} on the object{after} (released by {self.release_cause or '?'})"
                 self._flag("drop")
             if self.t_released is not None and not human_holds:
                 near = np.linalg.norm(np.asarray(c.tcp) - self.goal) <= self.cfg.goal_radius_m
@@ -124,7 +133,7 @@ class Judge:
             if self.t_presented is not None and self.t_released is not None:
                 tth = self.t_released - self.t_presented
             events.append(JudgeEvent("end", t, success=self.success, flags=tuple(self.flags),
-                                     time_to_handover_s=tth, attempts=attempts))
+                                     time_to_handover_s=tth, attempts=attempts, cause=self.drop_cause))
         return events
 
     def _update_release(self, t: float, c: ContactSummary, human_holds: bool, events: list[JudgeEvent]) -> None:
@@ -134,9 +143,10 @@ class Judge:
         other = c.robot_object_other and self.cfg.release_on_robot_contact
         self._other_since = (self._other_since if self._other_since is not None else t) if other else None
         hold = self.cfg.release_contact_s - 1e-9
-        if (self._pads_since is not None and t - self._pads_since >= hold) or (
-            self._other_since is not None and t - self._other_since >= hold
-        ):
+        by_pads = self._pads_since is not None and t - self._pads_since >= hold
+        by_other = self._other_since is not None and t - self._other_since >= hold
+        if by_pads or by_other:
             self.release_due = True
             self.t_released = t
-            events.append(JudgeEvent("released", t))
+            self.release_cause = "pads" if by_pads else "robot_contact"
+            events.append(JudgeEvent("released", t, cause=self.release_cause))

@@ -310,8 +310,15 @@ class SimService(Service):
         )
         self.pub_episode.put(msg)
         self.metrics.count(f"episode_{kind}")
+        if kind == "released":
+            self.metrics.count(f"released_by_{ev.cause}")
+            log.info("episode %d: the giver lets go (%s)", self.episode_index,
+                     "both pads held the object for the hold time" if ev.cause == "pads"
+                     else "a robot part other than the pads touched the object for the hold time")
         if kind == "end":
             self.metrics.count("episode_success" if ev.success else "episode_failure")
+            if ev.cause:
+                log.info("episode %d: drop: %s", self.episode_index, ev.cause)
             for f in ev.flags:
                 self.metrics.count(f"flag_{f}")
             log.info("episode %d ended: success=%s flags=%s time_to_handover=%s attempts=%d",

@@ -1,10 +1,14 @@
-"""The supervisor behind `handover up` and `handover demo`: health, restart of a dead process."""
+"""The supervisor behind `handover up` and `handover demo`: health, restart of a dead process, and
+no second stack on a cell in use."""
 
 from __future__ import annotations
 
 import sys
 
-from common.launch import Supervisor
+import pytest
+
+from common.bus import Bus
+from common.launch import Stack, Supervisor
 from tests.support import wait_for
 
 DAEMON = """
@@ -49,3 +53,17 @@ def test_the_live_line_writes_plain_lines_on_change_into_a_log():
     line.say("[handover] done")
     assert out.getvalue().splitlines() == ["t=0 task=approach", "t=5 task=grasp", "[handover] done"]
     assert "\r" not in out.getvalue() and "\033" not in out.getvalue()
+
+
+def test_a_second_stack_on_a_cell_in_use_is_refused(bus, zenoh_config_file, cell, tmp_path):
+    # another process's planner holds its health token on this cell
+    other = Bus.open(zenoh_config_file, cell)
+    try:
+        other.declare_health("planner")
+        assert wait_for(lambda: "planner" in bus.live_services(timeout=0.5), 10)
+        with pytest.raises(RuntimeError, match=r"already running on handover/.*planner.*--cell"):
+            Stack(bus, tmp_path, str(zenoh_config_file))
+    finally:
+        other.close()
+    # nothing was started
+    assert not list(tmp_path.glob("logs/*.log"))

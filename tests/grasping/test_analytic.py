@@ -302,6 +302,25 @@ def test_a_pinch_across_a_cylinder_is_not_a_wedge(bottle, rng):
     assert (analytic.turn_gain(frame, poses, P) < P.turn_gain_tol).all()
 
 
+def test_a_pinch_that_squeezes_the_object_out_scores_less(rng):
+    # a 7 cm bottle standing up (its back mirrored): pinched across its axis, and on a 5.9 cm
+    # chord with its axis 1.9 cm beyond the fingertips (it squeezes out along the approach)
+    obj = cylinder_cloud(OBJ, 0.035, 0.16, 1500, VIEW, rng)
+    frame = analytic.prepare_frame(obj, np.zeros((0, 3)), None, P, rng)
+    tip = gr.FINGER_BASE_Z + gr.FINGER_LENGTH
+    centred = _pinch(OBJ, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    at_tips = centred.copy()
+    at_tips[0, 3] = OBJ[0] - (tip + 0.019)  # hand-frame z = base x here
+    poses = np.stack([centred, at_tips])
+    g = analytic._geometry(frame, poses, P)
+    assert g.width[0] == pytest.approx(0.07, abs=0.006) and g.width[1] < 0.064
+    # the chord's ends slope back by asin(1.9 / 3.5) = 33 degrees (39 measured on the band)
+    assert np.degrees(np.arcsin(g.expel[0])) < P.expel_deg_tol
+    assert np.degrees(np.arcsin(g.expel[1])) > 30.0
+    f = analytic.expel_factor(g.expel, P)
+    assert f[0] == pytest.approx(1.0) and f[1] < 0.5
+
+
 def test_a_fitted_box_with_6_mm_to_spare_on_each_side_is_pinched(rng):
     # a food container 17 x 6.9 x 12 cm: 5.5 mm of room beside each pad across its thin side,
     # under the 6 mm object margin of a cloud, over the 4 mm of a fitted box's measured faces

@@ -81,6 +81,9 @@ def test_drop_after_release():
     events, _ = run(j, 1.2, 2.0, contacts(object_support=True, object_z=0.02), holds=False)
     end = [e for e in events if e.kind == "end"]
     assert end and end[0].flags == ("drop",) and not end[0].success
+    # the log says which trigger released it and what the pads held when it fell
+    assert j.release_cause == "pads"
+    assert end[0].cause.startswith("no pad on the object") and "released by pads" in end[0].cause
 
 
 def test_no_drop_while_the_giver_holds_it():
@@ -104,8 +107,9 @@ def test_release_on_robot_contact_elsewhere_is_configurable():
     on = Judge(JudgeConfig(), GOAL)
     off = Judge(JudgeConfig(release_on_robot_contact=False), GOAL)
     for j in (on, off):
-        run(j, 0.0, 1.0, contacts(robot_object_other=True))
+        events, _ = run(j, 0.0, 1.0, contacts(robot_object_other=True))
     assert on.release_due and not off.release_due
+    assert on.release_cause == "robot_contact" and off.release_cause == ""
 
 
 def test_bare_hand_never_releases_and_times_out():
