@@ -53,8 +53,15 @@
       <default class="collision">
         <geom type="capsule" contype="1" conaffinity="1" group="3" density="0" rgba="0.2 0.6 0.9 0.4"/>
         <default class="pad">
-          <!-- Grippy pads: torsional and rolling friction so a pinched object does not spin. -->
-          <geom type="box" condim="6" friction="1.5 0.02 0.0002" solref="0.004 1" solimp="0.95 0.99 0.001"/>
+          <!-- Grippy pads: torsional and rolling friction so a pinched object does not spin.
+               Priority 1, as the sim's objects have (services/sim/objects.py, STIFF_CONTACT): a
+               geom of higher priority sets the whole contact, and at priority 0 the objects' own
+               condim 3 and friction 1 ruled every pinch (no torsional friction: pinched bottles
+               turned and slid out of the pads). At equal priority MuJoCo takes the larger condim
+               and friction and averages solref / solimp: the pads' are STIFF_CONTACT's, so a pinch
+               keeps a hard object's stiffness (a card must not be squeezed through). -->
+          <geom type="box" condim="6" friction="1.5 0.02 0.0002" solref="0.002 1" solimp="0.99 0.999 0.0005"
+                priority="1"/>
         </default>
       </default>
       <!-- Position servos: force = kp (ctrl - q) - kv qdot, clipped to the torque limit. kv is kept
