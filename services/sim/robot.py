@@ -14,8 +14,10 @@ arm does where that matters to control:
   ctrl = q_cmd + (kv / kp) dq_cmd yields kp (q_cmd - q) + kv (dq_cmd - dq), a PD on the
   tracking error as Franka's joint impedance controller does;
 - the gripper's "move" ramps the opening at the commanded speed; "grasp" ramps closed at that
-  speed and squeezes with at most the commanded force (the actuator's force range is set to
-  it), and reports grasped while closed on something: width above 2 mm, or both pads touching.
+  speed until the fingers stop on something, then squeezes with the commanded force at once
+  (the actuator's force range is set to it), as the Franka Hand's grasp switches to force
+  control on contact, and reports grasped while closed on something: width above 2 mm, or both
+  pads touching.
 
 No zenoh here: the sim service feeds commands in and publishes `state()`.
 """
@@ -36,6 +38,11 @@ PANDA_XML = Path(__file__).resolve().parents[2] / "common" / "robot" / "panda.xm
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 ARM_ACTUATORS = tuple(f"actuator{i}" for i in range(1, 8))
 GRASPED_MIN_WIDTH = 0.002
+# The fingers count as stopped on something (the grasp's force applies at once) when the ramped
+# setpoint is this far past them and they move slower than this; free fingers lag a 0.2 m/s
+# ramp by 2-3 mm and move at its speed.
+BLOCKED_GAP_M = 0.004
+BLOCKED_SPEED_M_S = 0.02
 
 
 @dataclass(frozen=True)
@@ -72,6 +79,7 @@ class SimRobot:
         self.grip_act = aid("gripper")
         f1, f2 = jid("finger_joint1"), jid("finger_joint2")
         self.finger_qadr = np.array([model.jnt_qposadr[f1], model.jnt_qposadr[f2]])
+        self.finger_dadr = np.array([model.jnt_dofadr[f1], model.jnt_dofadr[f2]])
         self.tcp_site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, prefix + "tcp")
         kp = model.actuator_gainprm[self.act, 0]
         kv = -model.actuator_biasprm[self.act, 2]
@@ -99,6 +107,7 @@ class SimRobot:
         self.grip_set = self.grip_goal
         self.grip_speed = 0.1
         self._squeeze = 0.0
+        self._blocked = False
         self.model.actuator_forcerange[self.grip_act] = self._grip_force_default
         self._apply_arm_ctrl()
         self.data.ctrl[self.grip_act] = self.grip_set
@@ -138,6 +147,7 @@ class SimRobot:
         if not 0.0 <= cmd.width <= self.limits.gripper_width_max:
             return self._reject("gripper_width")
         self.grip_speed = float(cmd.speed)
+        self._blocked = False
         if cmd.action == "grasp":
             if self.grip_mode != "grasp":
                 self.gripper_closings += 1
@@ -162,8 +172,18 @@ class SimRobot:
         step = self.grip_speed * dt
         self.grip_set += min(max(self.grip_goal - self.grip_set, -step), step)
         ctrl = self.grip_set
-        if self.grip_mode == "grasp" and self.grip_set <= self.grip_goal + 1e-9:
-            ctrl = self.grip_goal - self._squeeze
+        if self.grip_mode == "grasp":
+            # Stopped on something while the ramp goes on (the setpoint well past the fingers,
+            # the fingers still): squeeze with the force now, not once the ramp has reached the
+            # goal. A ramp at 0.2 m/s built the force at 200 N/s through the servo's 1000 N/m,
+            # 20 N of 40 when the giver let go 0.1 s after the pads touched (seen: bottles, a
+            # bowl and a banana turned out of half-squeezing pads right after the release).
+            w = self.width()
+            w_dot = float(self.data.qvel[self.finger_dadr].sum())
+            if self.grip_set < w - BLOCKED_GAP_M and abs(w_dot) < BLOCKED_SPEED_M_S:
+                self._blocked = True
+            if self._blocked or self.grip_set <= self.grip_goal + 1e-9:
+                ctrl = self.grip_goal - self._squeeze
         self.data.ctrl[self.grip_act] = ctrl
         self._apply_arm_ctrl()
 

@@ -7,8 +7,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
-
 from common import messages as m
 from common.clock import Rate, SimClock
 from common.service import ServiceConfig, load_service_config

@@ -10,12 +10,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
-import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from tests.support import Proc  # noqa: F401  (re-exported)

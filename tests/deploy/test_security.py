@@ -15,7 +15,7 @@ import time
 import pytest
 import zenoh
 
-from tests.deploy.support import client_config_file, load_generator, loopback_site, make_certs, start_router
+from tests.deploy.support import load_generator, loopback_site, make_certs, start_router
 from tests.support import wait_for
 
 GEN = load_generator()

@@ -6,7 +6,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
 from common import messages as m
 from common.robot.kinematics import PandaKinematics

@@ -118,3 +118,23 @@ def test_grasp_closes_with_limited_force_and_reports_grasped(box):
     robot.command_gripper(m.GripperCommand(header=m.Header(stamp_ns=0), action="move", width=0.08, speed=0.1))
     run(model, data, robot, 1.0)
     assert robot.width() > 0.075 and not robot.grasped()
+
+
+def test_a_blocked_grasp_squeezes_with_its_force_at_once():
+    # the Franka Hand's grasp switches to force control on contact: 0.05 s after the fingers
+    # stop on a 6 cm box, at full speed, the squeeze is (nearly) the commanded force, long before
+    # the 0.2 m/s ramp could reach the goal width of 0
+    from common import messages as m
+
+    model, data = panda_world(0.06)
+    robot = SimRobot(model, data)
+    robot.command_gripper(m.GripperCommand(header=m.Header(stamp_ns=0), action="grasp", width=0.0, speed=0.2, force=40.0))
+    t_touch = None
+    for _ in range(300):
+        run(model, data, robot, 0.002)
+        if t_touch is None and robot.width() < 0.0605:
+            t_touch = data.time
+        if t_touch is not None and data.time >= t_touch + 0.05:
+            break
+    assert t_touch is not None and robot.grip_set > 0.02  # the ramp is far from its goal
+    assert abs(data.actuator_force[robot.grip_act]) > 35.0
