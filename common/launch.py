@@ -203,6 +203,26 @@ class Supervisor:
             p.stop()
 
 
+def refuse_running(bus: Bus, names: list[str], settle_s: float = 1.5) -> None:
+    """Raise RuntimeError when any of these services already holds its health token on this
+    cell. Two copies of a service on one cell share every key: each sim's episode events, frames
+    and commands reach the other's services (seen: a demo started beside another judged the
+    other's object). Only the services about to start are checked: the others of a cell may
+    run on other machines. A session just opened learns of the other peers by gossip within a
+    few hundred milliseconds (a liveliness query before that answers nothing), hence the
+    `settle_s` of polling."""
+    deadline = time.monotonic() + settle_s
+    running: list[str] = []
+    while True:
+        running = sorted(set(bus.live_services(timeout=0.5)) & set(names))
+        if running or time.monotonic() >= deadline:
+            break
+        time.sleep(0.25)
+    if running:
+        raise RuntimeError(f"services already running on handover/{bus.keys.cell}: {', '.join(running)}; "
+                           "stop them or pick another cell with --cell")
+
+
 def _common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cell", default="cell0", help="robot cell (keys under handover/<cell>/)")
     p.add_argument("--zenoh-config", metavar="FILE.json5", help="zenoh config for every process (default: local peer)")
@@ -237,6 +257,11 @@ def up_main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     with Bus.open(args.zenoh_config, args.cell) as bus:
+        try:
+            refuse_running(bus, names)
+        except RuntimeError as exc:
+            print(f"handover up: {exc}", file=sys.stderr)
+            return 1
         sup = Supervisor(bus, Path(args.log_dir), args.zenoh_config)
         try:
             for n in names:
@@ -302,13 +327,7 @@ class Stack:
         self.latency_wall_ms: list[float] = []
         self._lock = threading.Lock()
         names = list(self.PIPELINE)
-        # Two stacks on one cell share every key: each sim's episode events, frames and commands
-        # reach the other's services (seen: a demo started beside another judged the other's
-        # object). Refuse rather than mix them.
-        running = sorted(set(bus.live_services(timeout=1.0)) & {*names, "sim", "recorder"})
-        if running:
-            raise RuntimeError(f"services already running on handover/{bus.keys.cell}: {', '.join(running)}; "
-                               "stop them or pick another cell with --cell")
+        refuse_running(bus, [*names, "sim", "recorder"])
         if record is not None:
             keys = ["--keys", *record_keys] if record_keys else []
             self.sup.add("recorder", [sys.executable, "-m", "common.cli", "record", "-o", str(record), *keys],

@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from common.bus import Bus
-from common.launch import Stack, Supervisor
+from common.launch import Stack, Supervisor, up_main
 from tests.support import wait_for
 
 DAEMON = """
@@ -67,3 +67,17 @@ def test_a_second_stack_on_a_cell_in_use_is_refused(bus, zenoh_config_file, cell
         other.close()
     # nothing was started
     assert not list(tmp_path.glob("logs/*.log"))
+
+
+def test_up_refuses_to_start_a_service_already_running_on_the_cell(bus, zenoh_config_file, cell, tmp_path, capsys):
+    other = Bus.open(zenoh_config_file, cell)
+    try:
+        other.declare_health("planner")
+        assert wait_for(lambda: "planner" in bus.live_services(timeout=0.5), 10)
+        rc = up_main(["--services", "planner", "--log-dir", str(tmp_path / "up"), "--duration", "1",
+                      "--zenoh-config", str(zenoh_config_file), "--cell", cell])
+    finally:
+        other.close()
+    assert rc == 1
+    assert "already running" in capsys.readouterr().err
+    assert not (tmp_path / "up").exists()  # nothing was started
