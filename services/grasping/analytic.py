@@ -493,6 +493,11 @@ def _group_min_max(g: np.ndarray, v: np.ndarray, G: int) -> tuple[np.ndarray, np
     return lo, hi
 
 
+def _group_mean(g: np.ndarray, v: np.ndarray, sel: np.ndarray, G: int) -> np.ndarray:
+    """Per-group mean of v over the entries where sel holds (0 for a group with none)."""
+    return np.bincount(g[sel], weights=v[sel], minlength=G) / np.maximum(np.bincount(g[sel], minlength=G), 1)
+
+
 def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geometry:
     G = len(poses)
     local = _local(poses, frame.points)                              # (G, N, 3)
@@ -524,13 +529,11 @@ def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geome
     ny = np.abs(np.einsum("si,si->s", frame.normals[ni[ins]], poses[g_in, :3, 1]))
     lo = ly[ins] < ymin[g_in] + 0.004
     hi = ly[ins] > ymax[g_in] - 0.004
-    a_lo = np.bincount(g_in[lo], weights=ny[lo], minlength=G) / np.maximum(np.bincount(g_in[lo], minlength=G), 1)
-    a_hi = np.bincount(g_in[hi], weights=ny[hi], minlength=G) / np.maximum(np.bincount(g_in[hi], minlength=G), 1)
+    a_lo, a_hi = _group_mean(g_in, ny, lo, G), _group_mean(g_in, ny, hi, G)
     # the slope at each end of the full extent (observed or mirrored)
     nz = np.einsum("si,si->s", frame.normals[ni], poses[gi, :3, 2])
     e_lo, e_hi = ly < w_lo[gi] + 0.003, ly > w_hi[gi] - 0.003
-    z_lo = np.bincount(gi[e_lo], weights=nz[e_lo], minlength=G) / np.maximum(np.bincount(gi[e_lo], minlength=G), 1)
-    z_hi = np.bincount(gi[e_hi], weights=nz[e_hi], minlength=G) / np.maximum(np.bincount(gi[e_hi], minlength=G), 1)
+    z_lo, z_hi = _group_mean(gi, nz, e_lo, G), _group_mean(gi, nz, e_hi, G)
     expel = 0.5 * (np.clip(-z_lo, 0.0, 1.0) + np.clip(-z_hi, 0.0, 1.0))
     expel = np.where(width >= params.expel_min_width, expel, 0.0)
     return _Geometry(collide, n_in, width, xc, yc, zc, 0.5 * (a_lo + a_hi), expel, local)
