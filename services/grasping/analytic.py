@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 
 from common.robot import gripper as gr
 from services.grasping.boxes import Box, box_alignment, box_back, box_pinches, fit_box, snap_normals
+from services.grasping.pinch import expel_factor, group_min_max, hand_frame_points, turn_factor, turn_gain
 
 
 @dataclass(frozen=True)
@@ -405,14 +406,6 @@ def candidate_poses(frame: Frame, rng: np.random.Generator, params: AnalyticPara
 # --- evaluation ----------------------------------------------------------------------------------
 
 
-def _local(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """points (N, 3) in base -> (G, N, 3) float32 in each grasp's hand frame."""
-    R = poses[:, :3, :3].astype(np.float32)
-    t = poses[:, :3, 3].astype(np.float32)
-    # (P - t) R = P R - t R: one batched matmul over a shared point set
-    return np.matmul(points.astype(np.float32), R) - np.einsum("gj,gjk->gk", t, R)[:, None, :]
-
-
 def _in_box(local: np.ndarray, center: np.ndarray, half: np.ndarray) -> np.ndarray:
     c = center.astype(np.float32)
     h = half.astype(np.float32)
@@ -443,7 +436,7 @@ def reaches_past_crop(frame: Frame, poses: np.ndarray, params: AnalyticParams) -
     the crop cut the object: the object goes on there, unseen, toward the palm."""
     if not len(frame.cut) or not len(poses):
         return np.zeros(len(poses), bool)
-    local = _local(poses, frame.cut)
+    local = hand_frame_points(poses, frame.cut)
     tip = gr.FINGER_BASE_Z + gr.FINGER_LENGTH
     foot = (gr.in_palm_footprint(local, params.object_margin)
             & (local[..., 2] >= -params.approach_corridor) & (local[..., 2] <= tip))
@@ -461,7 +454,7 @@ def hand_collision(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> n
     hand_margin of a hand point."""
     if not len(frame.hand) or not len(poses):
         return np.zeros(len(poses), bool)
-    local = _local(poses, frame.hand)
+    local = hand_frame_points(poses, frame.hand)
     return swept_gripper_mask(local, gr.MAX_WIDTH, params.hand_margin, params.approach_corridor).any(axis=1)
 
 
@@ -483,16 +476,6 @@ class _Geometry:
     local: np.ndarray | None = None  # (G, N, 3) the frame's points in each grasp's hand frame
 
 
-def _group_min_max(g: np.ndarray, v: np.ndarray, G: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-group min and max of v for sorted group ids g (np.nonzero's row order)."""
-    lo, hi = np.full(G, np.inf), np.full(G, -np.inf)
-    if len(g):
-        starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
-        lo[g[starts]] = np.minimum.reduceat(v, starts)
-        hi[g[starts]] = np.maximum.reduceat(v, starts)
-    return lo, hi
-
-
 def _group_mean(g: np.ndarray, v: np.ndarray, sel: np.ndarray, G: int) -> np.ndarray:
     """Per-group mean of v over the entries where sel holds (0 for a group with none)."""
     return np.bincount(g[sel], weights=v[sel], minlength=G) / np.maximum(np.bincount(g[sel], minlength=G), 1)
@@ -500,7 +483,7 @@ def _group_mean(g: np.ndarray, v: np.ndarray, sel: np.ndarray, G: int) -> np.nda
 
 def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geometry:
     G = len(poses)
-    local = _local(poses, frame.points)                              # (G, N, 3)
+    local = hand_frame_points(poses, frame.points)                              # (G, N, 3)
     # a fitted box's faces are measured planes, not a silhouette: less margin (`box_object_margin`)
     m = params.object_margin if frame.box is None else params.box_object_margin
     corr = params.approach_corridor
@@ -514,12 +497,12 @@ def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geome
     pts = local[gi, ni]                                              # (S, 3)
     inside_all = np.ones(len(gi), bool)
     ly = pts[:, 1]
-    w_lo, w_hi = _group_min_max(gi, ly, G)
+    w_lo, w_hi = group_min_max(gi, ly, G)
     # what the fingers hold must have been seen: mirrored points only block and widen
     ins = inside_all & frame.observed[ni]
     g_in = gi[ins]
     n_in = np.bincount(g_in, minlength=G)
-    ymin, ymax = _group_min_max(g_in, ly[ins], G)
+    ymin, ymax = group_min_max(g_in, ly[ins], G)
     has = n_in > 0
     cnt = np.maximum(n_in, 1)
     xc = np.bincount(g_in, weights=pts[ins, 0], minlength=G) / cnt
@@ -537,61 +520,6 @@ def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geome
     expel = 0.5 * (np.clip(-z_lo, 0.0, 1.0) + np.clip(-z_hi, 0.0, 1.0))
     expel = np.where(width >= params.expel_min_width, expel, 0.0)
     return _Geometry(collide, n_in, width, xc, yc, zc, 0.5 * (a_lo + a_hi), expel, local)
-
-
-def turn_gain(frame: Frame, poses: np.ndarray, params: AnalyticParams,
-              local: np.ndarray | None = None) -> np.ndarray:
-    """(G,) how much narrower (m) the object is across the pads with the closing axis turned
-    about the approach by one of `turn_deg`, than as the grasp closes (0 where no turn helps).
-
-    The pads' strip (the closing region's x extent, its depth along z) turns with the fingers;
-    across it the extent of the seen points is taken (the mirrored back is a guess, and a
-    turned strip reaches other parts of it). A stable two-finger pinch closes along a
-    direction of locally least width; one that spans a corner or a diagonal does not."""
-    G = len(poses)
-    if not G or not frame.observed.any() or not params.turn_deg:
-        return np.zeros(G)
-    box = gr.closing_region(gr.MAX_WIDTH)
-    hx, hy, hz = (float(v) for v in box.half_extents)
-    reach = hx + hy * float(np.sin(np.radians(max(abs(a) for a in params.turn_deg))))
-    if local is None:  # (G, N, 3) frame.points in each grasp's hand frame (`score` has them)
-        local = _local(poses, frame.points)
-    near = ((np.abs(local[..., 2] - box.center[2]) <= hz) & (np.abs(local[..., 0]) <= reach)
-            & (np.abs(local[..., 1]) <= hy + reach) & frame.observed[None, :])
-    gi, ni = np.nonzero(near)
-    pts = local[gi, ni]
-
-    def across(deg: float) -> np.ndarray:
-        c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-        xr = c * pts[:, 0] + s_ * pts[:, 1]
-        yr = -s_ * pts[:, 0] + c * pts[:, 1]
-        strip = (np.abs(xr) <= hx) & (np.abs(yr) <= hy)
-        lo, hi = _group_min_max(gi[strip], yr[strip], G)
-        n = np.bincount(gi[strip], minlength=G)
-        return np.where(n >= params.min_points_in_region, hi - lo, np.nan)
-
-    now = across(0.0)
-    turned = np.stack([across(d) for d in params.turn_deg])
-    best = np.where(np.isnan(turned), np.inf, turned).min(axis=0)
-    gain = np.where(np.isfinite(now) & np.isfinite(best), now - best, 0.0)
-    return np.clip(gain, 0.0, None)
-
-
-def _ramp(gain: np.ndarray, tol: float, full: float, floor: float) -> np.ndarray:
-    """1 up to `tol`, falling linearly to `floor` at `full` and beyond."""
-    u = np.clip((np.asarray(gain) - tol) / max(full - tol, 1e-9), 0.0, 1.0)
-    return 1.0 - (1.0 - floor) * u
-
-
-def turn_factor(gain: np.ndarray, params: AnalyticParams) -> np.ndarray:
-    """Score factor of `turn_gain`: 1 up to `turn_gain_tol`, `turn_floor` from `turn_gain_full`."""
-    return _ramp(gain, params.turn_gain_tol, params.turn_gain_full, params.turn_floor)
-
-
-def expel_factor(expel: np.ndarray, params: AnalyticParams) -> np.ndarray:
-    """Score factor of `_Geometry.expel`: 1 up to `expel_deg_tol`, `expel_floor` from `expel_deg_full`."""
-    return _ramp(expel, np.sin(np.radians(params.expel_deg_tol)), np.sin(np.radians(params.expel_deg_full)),
-                 params.expel_floor)
 
 
 def _width_needed(frame: Frame, poses: np.ndarray, g: _Geometry, params: AnalyticParams) -> np.ndarray:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from common.robot import gripper as gr
-from services.grasping import analytic, boxes
+from services.grasping import analytic, boxes, pinch
 from tests.grasping.clouds import blob, box_cloud, cylinder_cloud
 
 VIEW = np.array([1.0, 0.0, -0.3])  # camera beside the robot, looking at the handover zone
@@ -83,7 +83,7 @@ def test_closing_mask_agrees_with_gripper_module(bottle, rng):
     obj, hand, palm = bottle
     frame = analytic.prepare_frame(obj, hand, palm, P, rng)
     poses = analytic.candidate_poses(frame, rng, P)[:50]
-    local = analytic._local(poses, frame.points)
+    local = pinch.hand_frame_points(poses, frame.points)
     assert np.array_equal(analytic.closing_mask(local), gr.points_in_closing_region(poses, frame.points))
     ours = analytic.swept_gripper_mask(local, gr.MAX_WIDTH, 0.01, 0.0).any(axis=1)
     assert np.array_equal(ours, gr.gripper_collision(poses, frame.points, margin=0.01))
@@ -284,9 +284,9 @@ def test_a_pinch_turned_off_the_narrowest_direction_scores_less(rng):
     poses = [_pinch(OBJ, approach, [0.0, np.cos(a), np.sin(a)]) for a in np.radians([0.0, 30.0])]
     g = analytic._geometry(frame, np.stack(poses), P)
     assert g.width[0] == pytest.approx(0.045, abs=0.003) and g.width[1] > 0.06  # across, and the diagonal
-    gain = analytic.turn_gain(frame, np.stack(poses), P)
+    gain = pinch.turn_gain(frame, np.stack(poses), P)
     assert gain[0] < P.turn_gain_tol and gain[1] > P.turn_gain_full
-    f = analytic.turn_factor(gain, P)
+    f = pinch.turn_factor(gain, P)
     assert f[0] == pytest.approx(1.0) and f[1] == pytest.approx(P.turn_floor)
     s, _ = analytic.score(frame, np.stack(poses), P)
     assert s[0] > 0 and s[1] < 0.5 * s[0]
@@ -299,7 +299,7 @@ def test_a_pinch_across_a_cylinder_is_not_a_wedge(bottle, rng):
     poses = np.stack([_pinch(OBJ, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]), _pinch(OBJ, [1.0, 0.3, 0.0], [-0.3, 1.0, 0.0])])
     g = analytic._geometry(frame, poses, P)
     assert (g.n_in > P.min_points_in_region).all()
-    assert (analytic.turn_gain(frame, poses, P) < P.turn_gain_tol).all()
+    assert (pinch.turn_gain(frame, poses, P) < P.turn_gain_tol).all()
 
 
 def test_a_pinch_that_squeezes_the_object_out_scores_less(rng):
@@ -317,7 +317,7 @@ def test_a_pinch_that_squeezes_the_object_out_scores_less(rng):
     # the chord's ends slope back by asin(1.9 / 3.5) = 33 degrees (39 measured on the band)
     assert np.degrees(np.arcsin(g.expel[0])) < P.expel_deg_tol
     assert np.degrees(np.arcsin(g.expel[1])) > 30.0
-    f = analytic.expel_factor(g.expel, P)
+    f = pinch.expel_factor(g.expel, P)
     assert f[0] == pytest.approx(1.0) and f[1] < 0.5
 
 
