@@ -50,7 +50,11 @@ class Proc:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def stop(self, timeout: float = 5.0) -> int:
+    def stop(self, timeout: float = 15.0) -> int:
+        # SIGINT, then SIGKILL (returncode -9) after `timeout`. Generous: a service stops in well
+        # under a second, but on a loaded 2-core CI machine a sim once took over 5 s (seen once,
+        # 21 Dec, not reproduced in 3 runs alone). A clean exit on SIGINT is what callers
+        # assert, not its speed.
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
