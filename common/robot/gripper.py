@@ -40,6 +40,8 @@ __all__ = [
     "gripper_boxes",
     "closing_region",
     "points_in_closing_region",
+    "PINCH_STRAY_POINTS",
+    "pinches",
     "in_palm_footprint",
     "gripper_collision",
     "gripper_min_distance",
@@ -239,6 +241,21 @@ def points_in_closing_region(grasps: np.ndarray, points: np.ndarray,
     poses, single = _as_poses(grasps)
     inside = _inside_box(_points_in_hand(poses, points), closing_region(width), margin)
     return inside[0] if single else inside
+
+
+# A closing region holding more hand points than this pinches the hand: a stray depth point or two
+# (flying pixels at the hand's silhouette) is tolerated. Grasping's hand filter and the planner's
+# closing check both count with it.
+PINCH_STRAY_POINTS = 2
+
+
+def pinches(grasps: np.ndarray, points: np.ndarray, margin: float = 0.0,
+            width: float = MAX_WIDTH) -> np.ndarray:
+    """(N,) bool (a bool for one grasp): more than PINCH_STRAY_POINTS of `points` (the giver's
+    hand) lie where the pads close, the closing region grown by `margin`: closing there would
+    pinch a thumb or finger beside the object."""
+    inside = np.asarray(points_in_closing_region(grasps, points, width, margin))
+    return np.count_nonzero(inside, axis=-1) > PINCH_STRAY_POINTS
 
 
 def gripper_collision(grasps: np.ndarray, points: np.ndarray, width: float = MAX_WIDTH,

@@ -493,7 +493,7 @@ class RobotChecker:
         ``closing_clearance_m``): closing there would pinch the giver's thumb or fingers beside the
         object, which the open-gripper and line checks cannot see (seen: five of fifteen eval
         episodes ended in hand contact as the pads closed on a thumb). Two stray depth points
-        are tolerated, as in the push limit.
+        are tolerated (`gripper.pinches`, the count grasping's hand filter uses too).
 
         The hysteresis runs the other way from the clearances': a new choice must keep
         ``closing_clearance_m + clearance_hysteresis_m`` (1.5 cm), the grasp chosen last tick
@@ -501,12 +501,11 @@ class RobotChecker:
         it is never kept below the safety level. A thumb beside the object, a few depth points
         moving in and out of the margin frame by frame, otherwise picks a grasp on the one frame
         it passes and drops it on the next (bench: switches while still 0.29 -> 0.17/s)."""
-        from common.robot.gripper import points_in_closing_region
+        from common.robot.gripper import pinches
 
         if not len(self.hand):
             return False
-        inside = points_in_closing_region(grasp, self.hand, margin=self._closing_margin(slack))
-        return int(np.count_nonzero(inside)) > 2
+        return bool(pinches(grasp, self.hand, margin=self._closing_margin(slack)))
 
     def _closing_margin(self, slack: float = 0.0) -> float:
         """The closing region's margin for a new choice (``slack`` 0) or the kept one."""
@@ -554,15 +553,14 @@ class RobotChecker:
         order, sl = order[far], sl[far]
         if not len(order):
             return order
-        from common.robot.gripper import gripper_collision, points_in_closing_region
+        from common.robot.gripper import gripper_collision, pinches
 
         hit = np.asarray(gripper_collision(cands.grasp[order], self.hand), dtype=bool).reshape(-1)
         reject("gripper_collision", int(hit.sum()))
         order, sl = order[~hit], sl[~hit]
         if not len(order):
             return order
-        inside = points_in_closing_region(cands.grasp[order], self.hand, margin=self._closing_margin())
-        pinch = np.count_nonzero(np.asarray(inside).reshape(len(order), -1), axis=1) > 2
+        pinch = np.asarray(pinches(cands.grasp[order], self.hand, margin=self._closing_margin())).reshape(-1)
         for r in np.flatnonzero(pinch & (sl > 0)):  # the previous choice: its hysteresis
             pinch[r] = self.hand_between_fingers(cands.grasp[order[r]], sl[r])
         reject("hand_between_fingers", int(pinch.sum()))

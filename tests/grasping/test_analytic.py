@@ -113,6 +113,24 @@ def test_hand_filter_rejects_a_grasp_through_the_hand_and_keeps_one_clear(rng):
     assert not analytic.hand_collision(frame, behind[None], analytic.AnalyticParams(approach_corridor=0.0, viewpoint=tuple(EYE)))[0]
 
 
+def test_hand_filter_rejects_a_grasp_that_would_close_on_a_finger_beside_the_object(rng):
+    # a finger lies against the object inside the pads' sweep, 1.4 cm from either pad: the open
+    # gripper clears it by more than hand_margin, but closing would pinch it
+    obj = box_cloud(OBJ, [0.015, 0.015, 0.02], 300, VIEW, rng)
+    finger = blob(OBJ + [0.0, 0.022, 0.0], 0.0015, 40, rng)
+    frame = analytic.prepare_frame(obj, finger, None, P, rng)
+    down = np.eye(4)
+    down[:3, :3] = np.diag([-1.0, 1.0, -1.0])  # approach -z (from above), fingers along y
+    down[:3, 3] = OBJ + [0.0, 0.0, 0.0854]      # the object between the pads
+    beside = down.copy()
+    beside[:3, 3] += [0.035, 0.0, 0.0]          # the pads 3.5 cm along x: the finger is clear
+    assert not gr.gripper_collision(down, finger, margin=P.hand_margin)
+    assert analytic.hand_collision(frame, np.stack([down, beside]), P).tolist() == [True, False]
+    assert gr.pinches(down, finger, margin=P.hand_margin) and not gr.pinches(beside, finger, margin=P.hand_margin)
+    # two stray points are tolerated (flying pixels at the hand's silhouette)
+    assert not gr.pinches(down, finger[:gr.PINCH_STRAY_POINTS])
+
+
 def test_score_prefers_centred_grasps(rng):
     obj = box_cloud(OBJ, [0.02, 0.02, 0.06], 400, VIEW, rng)
     frame = analytic.prepare_frame(obj, np.zeros((0, 3)), None, P, rng)
