@@ -53,6 +53,19 @@ class TrainResult:
     steps: int = 0
 
 
+def _shade(rng: np.random.Generator, on: np.ndarray, c: tuple[int, int], size: int, colour: np.ndarray) -> np.ndarray:
+    """Pixel colours of a solid of `colour` over the `on` pixels, lit by a brightness ramp from a
+    random side (a held bottle is bright on one side, dark on the other) with some noise, so
+    flat colour is not the cue that tells it from a hand."""
+    h, w = on.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    d = rng.normal(size=2)
+    ramp = ((xx - c[0]) * d[0] + (yy - c[1]) * d[1]) / (np.hypot(*d) * max(size, 1))
+    light = np.clip(1.0 + rng.uniform(0.2, 0.6) * ramp, 0.3, 1.5)[..., None]
+    shade = rng.normal(0, 12, (h, w, 1))
+    return np.clip(colour * light[on] + shade[on], 0, 255)
+
+
 def _paste_distractors(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray) -> None:
     """Draw 1-2 random shapes of random colour over the image and mark them not-hand (in place).
 
@@ -71,24 +84,60 @@ def _paste_distractors(rng: np.random.Generator, img: np.ndarray, mask: np.ndarr
             pts = np.array(c) + rng.integers(-a, a + 1, (int(rng.integers(3, 6)), 2))
             cv2.fillPoly(layer, [pts.astype(np.int32)], 1)
     on = layer > 0
-    colour = rng.integers(0, 256, 3).astype(np.float64)
-    # lit like a solid: a brightness ramp across the shape (a held bottle is bright on one side,
-    # dark on the other), so flat colour is not the cue that tells it from a hand
-    yy, xx = np.mgrid[0:h, 0:w]
-    d = rng.normal(size=2)
-    ramp = ((xx - c[0]) * d[0] + (yy - c[1]) * d[1]) / (np.hypot(*d) * max(a, 1))
-    light = np.clip(1.0 + rng.uniform(0.2, 0.6) * ramp, 0.3, 1.5)[..., None]
-    shade = rng.normal(0, 12, (h, w, 1))
-    img[on] = np.clip(colour * light[on] + shade[on], 0, 255)
+    img[on] = _shade(rng, on, c, a, rng.integers(0, 256, 3).astype(np.float64))
     mask[on] = 0
 
 
-def _augment(rng: np.random.Generator, x, y, crop: int = 0, distractors: float = 0.0):
+def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray) -> bool:
+    """Paste an object as a hand holds it, in place: a box or a bottle (rotated rectangle or
+    ellipse, about a palm's size) centred on a hand pixel near the hand's middle, with the hand
+    in front of it on one side of a line through it (fingers curled over its near face) and
+    the object in front on the other. Its pixels become not-hand; the hand pixels left on top
+    stay hand. Half the objects are bright (white, cream, pale packaging): seen, a white bottle
+    held in the fist was called hand almost whole, since nothing in a bare-hand recording is
+    a bright solid inside the hand's outline. False (nothing pasted) when the image shows no hand.
+    """
+    rows, cols = np.nonzero(mask)
+    if len(rows) < 30:
+        return False
+    h, w = mask.shape
+    # the ROI is the 20 cm crop sphere around the palm (40 cm across): the palm is at its
+    # centre, and an object of 5 to 18 cm is a half-length of 6 to 23 % of the side
+    near = int(np.argmin((rows - h / 2) ** 2 + (cols - w / 2) ** 2))
+    c = (int(cols[near] + rng.normal(0, 0.05 * w)), int(rows[near] + rng.normal(0, 0.05 * h)))
+    a = int(max(4, rng.uniform(0.06, 0.23) * w))
+    b = int(max(3, a * rng.uniform(0.35, 0.9)))
+    angle = float(rng.uniform(0, 180))
+    layer = np.zeros((h, w), np.uint8)
+    if rng.random() < 0.5:
+        cv2.ellipse(layer, c, (a, b), angle, 0, 360, 1, -1)
+    else:
+        box = cv2.boxPoints(((float(c[0]), float(c[1])), (2.0 * a, 2.0 * b), angle))
+        cv2.fillPoly(layer, [np.round(box).astype(np.int32)], 1)
+    on = layer > 0
+    if rng.random() < 0.75:
+        # the hand in front on one side of a line through the object's centre
+        yy, xx = np.mgrid[0:h, 0:w]
+        t = rng.uniform(0, np.pi)
+        side = (xx - c[0]) * np.cos(t) + (yy - c[1]) * np.sin(t) > rng.uniform(-0.5, 0.5) * a
+        on &= ~(side & (mask > 0))
+    if rng.random() < 0.5:
+        colour = rng.uniform(190, 255) * np.array([1.0, *rng.uniform(0.85, 1.0, 2)])[rng.permutation(3)]
+    else:
+        colour = rng.integers(0, 256, 3).astype(np.float64)
+    img[on] = _shade(rng, on, c, a, colour)
+    mask[on] = 0
+    return True
+
+
+def _augment(rng: np.random.Generator, x, y, crop: int = 0, distractors: float = 0.0, held: float = 0.0):
     import torch
 
-    if distractors > 0:
+    if distractors > 0 or held > 0:
         xs, ys = x.permute(0, 2, 3, 1).numpy().copy(), y[:, 0].numpy().copy()
         for i in range(len(xs)):
+            if rng.random() < held:
+                _paste_held(rng, xs[i], ys[i])
             if rng.random() < distractors:
                 _paste_distractors(rng, xs[i], ys[i])
         x, y = torch.from_numpy(xs).permute(0, 3, 1, 2).contiguous(), torch.from_numpy(ys)[:, None]
@@ -122,12 +171,14 @@ def train(
     crop: int = 0,
     distractors: float = 0.0,
     init: Path | None = None,
+    held: float = 0.0,
 ) -> TrainResult:
     """Train a `HandSegNet` on ``data`` for ``steps`` batches; save to ``out`` (when given).
 
     ``crop`` > 0 trains on random square windows of that side (a multiple of 32); evaluation
     and the saved input size stay the dataset's full size. ``distractors`` is the share of
-    images that get pasted not-hand shapes (`_paste_distractors`). ``init`` fine-tunes a
+    images that get pasted not-hand shapes (`_paste_distractors`), ``held`` the share that get an
+object pasted as if held in the hand (`_paste_held`). ``init`` fine-tunes a
     checkpoint of the same architecture instead of starting from scratch.
     """
     import torch
@@ -165,7 +216,7 @@ def train(
     running = None
     for step in bar:
         idx = rng.choice(train_idx, size=min(batch, len(train_idx)), replace=len(train_idx) < batch)
-        x, y = _augment(rng, images[idx].float(), masks[idx], crop, distractors)
+        x, y = _augment(rng, images[idx].float(), masks[idx], crop, distractors, held)
         x, y = x.to(dev), y.to(dev)
         model.train()
         logits = model(x)
@@ -189,7 +240,7 @@ def train(
         pred = predict(model, data.images[val_idx], dev)
         res.val = seg_metrics(pred, data.masks[val_idx])
     if out is not None:
-        info = {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "crop": crop, "threads": threads, "distractors": distractors,
+        info = {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "crop": crop, "threads": threads, "distractors": distractors, "held": held,
                 "init": str(init) if init else None, "train_images": int(len(train_idx)),
                 "seconds": round(res.seconds, 1), "final_loss": float(np.mean(res.losses[-20:])),
                 "dataset": data.meta, "val": res.val.as_dict() if res.val else None}

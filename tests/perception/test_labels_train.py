@@ -96,3 +96,32 @@ def test_pasted_distractors_are_not_hand_and_shaded_like_a_solid():
         v = img[pasted].astype(float).mean(axis=1)
         ramps += np.percentile(v, 90) - np.percentile(v, 10) > 40
     assert ramps >= 8
+
+
+def test_a_pasted_held_object_sits_on_the_hand_with_fingers_left_in_front():
+    import cv2
+
+    from services.perception.train import _paste_held
+
+    rng = np.random.default_rng(4)
+    hand = np.zeros((160, 160), np.uint8)
+    hand[60:110, 55:105] = 1                      # the palm, at the ROI's centre
+    hand[20:60, 70:90] = 1                        # a forearm above it
+    skin = np.array((90, 60, 40), np.uint8)
+    in_front = 0
+    for _ in range(20):
+        img = np.zeros((160, 160, 3), np.uint8)
+        img[hand > 0] = skin
+        mask = hand.copy()
+        assert _paste_held(rng, img, mask)
+        painted = (img != np.where(hand[..., None] > 0, skin, 0)).any(axis=-1)
+        assert not (mask > hand).any()                       # nothing becomes hand
+        assert not (painted & (mask > 0)).any()              # what is repainted is not-hand
+        covered = (hand > 0) & (mask == 0)
+        assert covered.any()                                 # it sits on the hand
+        # hand pixels left on top of it: inside the object's outline, still hand
+        hull = np.zeros_like(hand)
+        cv2.fillPoly(hull, [cv2.convexHull(np.argwhere(painted)[:, ::-1].astype(np.int32))], 1)
+        in_front += bool(((hull > 0) & (mask > 0)).sum() > 10)
+    assert 8 <= in_front <= 19
+    assert not _paste_held(rng, np.zeros((160, 160, 3), np.uint8), np.zeros((160, 160), np.uint8))
