@@ -41,6 +41,7 @@ class ContactSummary:
     object_support: bool  # the object touches the table, the floor or the bin
     object_z: float  # lowest point (or centre) height of the object in base
     tcp: tuple[float, float, float]  # tcp position in base
+    robot_human_pair: str = ""  # "robot geom / human geom" of the strongest robot-human contact
 
     @property
     def both_pads(self) -> bool:
@@ -74,6 +75,7 @@ class Judge:
     release_due: bool = False
     release_cause: str = ""  # pads | robot_contact (HandoverSim's second trigger)
     drop_cause: str = ""
+    contact_cause: str = ""  # the first robot-human contact: which geoms, when, how hard
     _pads_since: float | None = None
     _other_since: float | None = None
     _goal_since: float | None = None
@@ -98,6 +100,10 @@ class Judge:
             events.append(JudgeEvent("presented", t))
 
         if c.robot_human_force > 0.0:
+            if "hand_contact" not in self.flags:
+                since = "" if self.t_presented is None else f", {t - self.t_presented:.2f} s after the presentation"
+                self.contact_cause = (f"{c.robot_human_pair or 'robot / human'} at t={t:.2f} s"
+                                      f"{since}, {c.robot_human_force:.1f} N")
             self._flag("hand_contact")
 
         if not self.bare_hand:
@@ -133,8 +139,15 @@ class Judge:
             if self.t_presented is not None and self.t_released is not None:
                 tth = self.t_released - self.t_presented
             events.append(JudgeEvent("end", t, success=self.success, flags=tuple(self.flags),
-                                     time_to_handover_s=tth, attempts=attempts, cause=self.drop_cause))
+                                     time_to_handover_s=tth, attempts=attempts, cause=self.end_cause))
         return events
+
+    @property
+    def end_cause(self) -> str:
+        """What went wrong, for the log: the drop's cause and the first hand contact."""
+        parts = ([f"drop: {self.drop_cause}"] if self.drop_cause else []) + (
+            [f"hand contact: {self.contact_cause}"] if self.contact_cause else [])
+        return "; ".join(parts)
 
     def _update_release(self, t: float, c: ContactSummary, human_holds: bool, events: list[JudgeEvent]) -> None:
         if self.t_released is not None or not human_holds:

@@ -318,7 +318,7 @@ class SimService(Service):
         if kind == "end":
             self.metrics.count("episode_success" if ev.success else "episode_failure")
             if ev.cause:
-                log.info("episode %d: drop: %s", self.episode_index, ev.cause)
+                log.info("episode %d: %s", self.episode_index, ev.cause)
             for f in ev.flags:
                 self.metrics.count(f"flag_{f}")
             log.info("episode %d ended: success=%s flags=%s time_to_handover=%s attempts=%d",

@@ -484,7 +484,7 @@ class World:
         d = self.data
         n = d.ncon
         left = right = other = support = False
-        force = 0.0
+        force, pair = 0.0, ""
         if n:
             g = d.contact.geom[:n]
             g1, g2 = g[:, 0], g[:, 1]
@@ -506,9 +506,12 @@ class World:
                 f6 = np.zeros(6)
                 for i in rh:
                     mujoco.mj_contactForce(self.model, d, int(i), f6)
-                    force = max(force, float(f6[0]))
+                    if float(f6[0]) > force:
+                        force = float(f6[0])
+                        r, h = (g1[i], g2[i]) if rob1[i] else (g2[i], g1[i])
+                        pair = f"{self.model.geom(int(r)).name or r} / {self.model.geom(int(h)).name or h}"
         oz = float(d.xpos[self.object_body][2]) if self.object_body >= 0 else 1.0
-        return ContactSummary(left, right, other, force, support, oz, tuple(self.robot.tcp_pose()[:3, 3]))
+        return ContactSummary(left, right, other, force, support, oz, tuple(self.robot.tcp_pose()[:3, 3]), pair)
 
     def camera_pose(self) -> np.ndarray:
         return camera_optical_pose(self.model, self.data, self.cam_id)

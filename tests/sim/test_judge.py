@@ -66,10 +66,12 @@ def test_success_carries_time_to_handover_and_attempts():
 def test_scripted_hand_contact_fails_at_once():
     j = Judge(JudgeConfig(), GOAL)
     run(j, 0.0, 1.0, contacts())
-    events, _ = run(j, 1.0, 1.1, contacts(robot_human_force=0.3))
+    events, _ = run(j, 1.0, 1.1, contacts(robot_human_force=0.3, robot_human_pair="hand_link / human/index1"))
     end = [e for e in events if e.kind == "end"]
     assert end and end[0].success is False and "hand_contact" in end[0].flags
     assert j.ended
+    # the log says which robot part touched which part of the giver, and when
+    assert end[0].cause.startswith("hand contact: hand_link / human/index1 at t=1.0")
 
 
 def test_drop_after_release():
@@ -83,7 +85,7 @@ def test_drop_after_release():
     assert end and end[0].flags == ("drop",) and not end[0].success
     # the log says which trigger released it and what the pads held when it fell
     assert j.release_cause == "pads"
-    assert end[0].cause.startswith("no pad on the object") and "released by pads" in end[0].cause
+    assert end[0].cause.startswith("drop: no pad on the object") and "released by pads" in end[0].cause
 
 
 def test_no_drop_while_the_giver_holds_it():
