@@ -42,6 +42,7 @@ class ContactSummary:
     object_z: float  # lowest point (or centre) height of the object in base
     tcp: tuple[float, float, float]  # tcp position in base
     robot_human_pair: str = ""  # "robot geom / human geom" of the strongest robot-human contact
+    robot_object_part: str = ""  # a robot geom other than the pads touching the object
 
     @property
     def both_pads(self) -> bool:
@@ -74,6 +75,7 @@ class Judge:
     success: bool | None = None
     release_due: bool = False
     release_cause: str = ""  # pads | robot_contact (HandoverSim's second trigger)
+    release_part: str = ""  # robot_contact: the robot geom that touched the object
     drop_cause: str = ""
     contact_cause: str = ""  # the first robot-human contact: which geoms, when, how hard
     _pads_since: float | None = None
@@ -112,7 +114,10 @@ class Judge:
                 if "drop" not in self.flags:
                     pads = "one pad" if (c.left_pad_object or c.right_pad_object) else "no pad"
                     after = "" if self.t_released is None else f" {t - self.t_released:.2f} s after the release"
-                    self.drop_cause = f"{pads} on the object{after} (released by {self.release_cause or '?'})"
+                    by = self.release_cause or "?"
+                    if self.release_part:
+                        by += f": {self.release_part}"
+                    self.drop_cause = f"{pads} on the object{after} (released by {by})"
                 self._flag("drop")
             if self.t_released is not None and not human_holds:
                 near = np.linalg.norm(np.asarray(c.tcp) - self.goal) <= self.cfg.goal_radius_m
@@ -162,4 +167,5 @@ class Judge:
             self.release_due = True
             self.t_released = t
             self.release_cause = "pads" if by_pads else "robot_contact"
+            self.release_part = "" if by_pads else c.robot_object_part
             events.append(JudgeEvent("released", t, cause=self.release_cause))

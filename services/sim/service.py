@@ -314,7 +314,8 @@ class SimService(Service):
             self.metrics.count(f"released_by_{ev.cause}")
             log.info("episode %d: the giver lets go (%s)", self.episode_index,
                      "both pads held the object for the hold time" if ev.cause == "pads"
-                     else "a robot part other than the pads touched the object for the hold time")
+                     else "a robot part other than the pads touched the object for the hold time: "
+                     + (self.world.judge.release_part or "?"))
         if kind == "end":
             self.metrics.count("episode_success" if ev.success else "episode_failure")
             if ev.cause:

@@ -484,7 +484,7 @@ class World:
         d = self.data
         n = d.ncon
         left = right = other = support = False
-        force, pair = 0.0, ""
+        force, pair, part = 0.0, "", ""
         if n:
             g = d.contact.geom[:n]
             g1, g2 = g[:, 0], g[:, 1]
@@ -498,8 +498,11 @@ class World:
             other_geom = np.where(obj1, g2c, g1c)
             left = bool(np.any(with_obj & (other_geom == self.left_pad)))
             right = bool(np.any(with_obj & (other_geom == self.right_pad)))
-            other = bool(np.any(with_obj & self.geom_robot[other_geom]
-                                & (other_geom != self.left_pad) & (other_geom != self.right_pad)))
+            touching = with_obj & self.geom_robot[other_geom] & (other_geom != self.left_pad) & (other_geom != self.right_pad)
+            other = bool(np.any(touching))
+            if other:
+                g = int(other_geom[np.flatnonzero(touching)[0]])
+                part = self.model.geom(g).name or f"geom {g}"
             support = bool(np.any((obj1 & sup2) | (obj2 & sup1)))
             rh = np.nonzero((rob1 & hum2) | (rob2 & hum1))[0]
             if len(rh):
@@ -511,7 +514,7 @@ class World:
                         r, h = (g1[i], g2[i]) if rob1[i] else (g2[i], g1[i])
                         pair = f"{self.model.geom(int(r)).name or r} / {self.model.geom(int(h)).name or h}"
         oz = float(d.xpos[self.object_body][2]) if self.object_body >= 0 else 1.0
-        return ContactSummary(left, right, other, force, support, oz, tuple(self.robot.tcp_pose()[:3, 3]), pair)
+        return ContactSummary(left, right, other, force, support, oz, tuple(self.robot.tcp_pose()[:3, 3]), pair, part)
 
     def camera_pose(self) -> np.ndarray:
         return camera_optical_pose(self.model, self.data, self.cam_id)

@@ -109,9 +109,10 @@ def test_release_on_robot_contact_elsewhere_is_configurable():
     on = Judge(JudgeConfig(), GOAL)
     off = Judge(JudgeConfig(release_on_robot_contact=False), GOAL)
     for j in (on, off):
-        events, _ = run(j, 0.0, 1.0, contacts(robot_object_other=True))
+        events, _ = run(j, 0.0, 1.0, contacts(robot_object_other=True, robot_object_part="hand_link"))
     assert on.release_due and not off.release_due
     assert on.release_cause == "robot_contact" and off.release_cause == ""
+    assert on.release_part == "hand_link"  # the log names the part that made the giver let go
 
 
 def test_bare_hand_never_releases_and_times_out():
