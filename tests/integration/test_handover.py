@@ -5,7 +5,8 @@ grasping, planner, control and the recorder, exactly as `handover demo` starts t
 
 `test_handover_succeeds_end_to_end` runs one short scenario (the banana held at 45 degrees, the
 one the whole systematic suite succeeded on in every evaluation run since the fixes of 13 Dec,
-in 2.9-4.8 s) and checks that the robot takes the object without touching the hand, that data
+in 2.9-7.7 s; a drop or a timeout gets one more try, a hand contact fails at once) and checks
+that the robot takes the object without touching the hand, that data
 flowed through every stage (clouds, grasps and motion commands carry the camera's source
 stamp), and that the recording holds every channel and replays. `test_other_scenario_succeeds`
 runs a harder one (the banana flat on the palm, HANDOVER_E2E_SCENARIO to choose another) only
@@ -45,6 +46,16 @@ def _episode(bus, zenoh_config_file, tmp_path, scenario=SCENARIO, timeout_s=300)
 @pytest.mark.slow
 def test_handover_succeeds_end_to_end(bus, zenoh_config_file, tmp_path):
     stack, res, rec = _episode(bus, zenoh_config_file, tmp_path)
+    assert "hand_contact" not in res.flags, f"the robot touched the hand: {res}\n{_logs(tmp_path)}"
+    if not res.success:
+        # One more try on a drop or a timeout, never on a hand contact: single episodes flip
+        # between runs of one seed (six processes share two cores, so timing differs), and this
+        # one failed 1 of 7 local runs on 21 Dec (a drop after a 12 s approach).
+        first, tmp_path = res, tmp_path / "retry"
+        tmp_path.mkdir()
+        stack, res, rec = _episode(bus, zenoh_config_file, tmp_path)
+        assert "hand_contact" not in res.flags, f"the robot touched the hand: {res}\n{_logs(tmp_path)}"
+        assert res.success, f"episode failed twice: {first}, then {res}\n{_logs(tmp_path)}"
     assert res.scenario == SCENARIO and res.object == "banana", _logs(tmp_path)
     assert res.success and not res.flags, f"episode failed: {res}\n{_logs(tmp_path)}"
     assert stack.latency_sim_ms, "no motion command carried a camera source stamp\n" + _logs(tmp_path)
