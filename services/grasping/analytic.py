@@ -451,11 +451,9 @@ def blocked(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> np.ndarr
 
 def hand_collision(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> np.ndarray:
     """(G,) True where the open gripper, or its straight approach from the standoff, comes within
-    hand_margin of a hand point, or where the pads would close on the hand: hand points in the
-    closing region grown by hand_margin (`gripper.pinches`, the planner's closing check at its
-    safety level; without it the set kept grasps across the fingers wrapped round a small
-    object, which the planner then rejected one by one: a mayo bottle held in a fist got 20-50
-    of them a tick and no feasible grasp)."""
+    hand_margin of a hand point, or where the pads would close on the hand (`gripper.pinches`
+    with hand_margin: the planner's closing check at its safety level; services/grasping/README.md,
+    "Hand filter")."""
     if not len(frame.hand) or not len(poses):
         return np.zeros(len(poses), bool)
     local = hand_frame_points(poses, frame.hand)
