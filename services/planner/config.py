@@ -121,6 +121,7 @@ class PlannerConfig(ServiceConfig):
     approach_stall_s: float = Field(1.0, ge=0, description="an approach whose standoff error has not fallen by approach_stall_progress_m for this long follows the checked straight joint path to the standoff's IK solution (control's follow_path) instead of RMPflow's pull, until the arm is at its end (ours: RMPflow settled 5-32 cm short beside a joint limit on a newspaper, a letter and a pillow; 0 = off)")
     approach_stall_progress_m: float = Field(0.01, gt=0, description="... progress (m, the position error plus 0.1 m per radian of orientation error) that counts")
     track_distance_m: float = Field(0.25, gt=0, description="distance of the clear tracking pose from the object")
+    track_object_clearance_m: float = Field(0.05, ge=0, description="the clear tracking pose backs off until the open gripper (hand frame to fingertips) keeps this from every object point (ours: set back from the centroid alone, the fingers reached into a large object's near part, and the giver let go on the palm's touch)")
     drop_position: tuple[float, float, float] | None = Field(None, description="drop position of the tcp in base; None = the tcp at home (control's home mode)")
     selection: SelectionConfig = Field(default_factory=SelectionConfig)
     checks: ChecksConfig = Field(default_factory=ChecksConfig)

@@ -430,7 +430,8 @@ class Planner:
         elif intent.target == "clear" and clouds is not None:
             target = clear_pose(np.asarray(clouds.object_points), keep_clear,
                                 toward=np.array([0.0, 0.0, 0.0]), distance_m=cfg.track_distance_m,
-                                clearance_m=cfg.checks.standoff_clearance_m + 0.05)
+                                clearance_m=cfg.checks.standoff_clearance_m + 0.05,
+                                object_clearance_m=cfg.track_object_clearance_m)
         elif intent.target == "drop" and cfg.drop_position is not None and T_hand is not None:
             mode = "track_pose"
             # keep the current orientation; put the tcp (not the hand frame) on the drop position

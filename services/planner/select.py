@@ -233,16 +233,47 @@ def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
 
 
 def clear_pose(object_points: np.ndarray, hand_points: np.ndarray, toward: np.ndarray,
-               distance_m: float = 0.25, clearance_m: float = 0.10) -> np.ndarray | None:
-    """A hand pose looking at the object from ``distance_m`` on the robot's side, clear of the hand.
+               distance_m: float = 0.25, clearance_m: float = 0.10,
+               object_clearance_m: float = 0.05) -> np.ndarray | None:
+    """A hand pose looking at the object from ``distance_m`` on the robot's side, clear of both.
 
     Used when no grasp is feasible: the robot "tracks" the object, staying away from it. z points
     from the pose to the object centroid (an approach direction), y is kept horizontal; the pose
-    is moved back until every hand point is ``clearance_m`` away from its origin.
+    is moved back until every hand point is ``clearance_m`` away from its origin and every
+    object point ``object_clearance_m`` from the gripper's axis, origin to fingertips. A pose
+    set back from the centroid alone put the open fingers into a large object's near part (seen:
+    the palm rested on a 35 cm pillow's drooping corner while the robot waited, and HandoverSim's
+    giver lets go on 0.1 s of such contact; the pillow, the plate and the T-shirt of one run
+    fell so, before any grasp).
     """
+    from common.robot.gripper import FINGER_BASE_Z, FINGER_LENGTH
+
     obj = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
     if not len(obj):
         return None
+    c = obj.mean(axis=0)
+    d = np.asarray(toward, dtype=np.float64) - c
+    d[2] = 0.0  # back off horizontally, toward the robot
+    if np.linalg.norm(d) < 1e-6:
+        d = np.array([-1.0, 0.0, 0.0])
+    d /= np.linalg.norm(d)
+    z = -d
+    y = np.cross(z, [0.0, 0.0, 1.0])
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    hand = np.asarray(hand_points, dtype=np.float64).reshape(-1, 3)
+    reach = FINGER_BASE_Z + FINGER_LENGTH
+    for extra in np.arange(0.0, 0.31, 0.05):
+        p = c + (distance_m + extra) * d
+        # object points' distance to the segment p -> p + reach z (the palm and the fingers)
+        along = np.clip((obj - p) @ z, 0.0, reach)
+        d_obj = np.linalg.norm(obj - (p + along[:, None] * z), axis=1)
+        if (not len(hand) or np.min(np.linalg.norm(hand - p, axis=1)) >= clearance_m) and (
+                np.min(d_obj) >= object_clearance_m):
+            T = np.eye(4)
+            T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, p
+            return T
+    return None
     c = obj.mean(axis=0)
     d = np.asarray(toward, dtype=np.float64) - c
     d[2] = 0.0  # back off horizontally, toward the robot

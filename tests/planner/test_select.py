@@ -145,6 +145,25 @@ def test_clear_pose_keeps_away_from_the_hand():
     np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9)
 
 
+def test_clear_pose_keeps_the_open_gripper_out_of_a_large_object():
+    # a 36 cm cushion held flat: its near edge is 18 cm from its centroid, so a pose 25 cm from
+    # the centroid would put the fingertips (11 cm along z) 4 cm into it
+    rng = np.random.default_rng(1)
+    obj = np.column_stack([rng.uniform(0.42, 0.78, 800), rng.uniform(-0.15, 0.15, 800),
+                           rng.uniform(0.38, 0.42, 800)])
+    T = clear_pose(obj, np.zeros((0, 3)), toward=np.zeros(3), distance_m=0.25, clearance_m=0.1,
+                   object_clearance_m=0.05)
+    assert T is not None
+    tips = T[:3, 3] + np.linspace(0.0, 0.1124, 12)[:, None] * T[:3, 2]
+    gaps = np.linalg.norm(obj[None] - tips[:, None], axis=2)
+    assert gaps.min() >= 0.05
+    assert np.linalg.norm(T[:3, 3] - obj.mean(0)) <= 0.25 + 0.15  # not backed off further than needed
+    # with no object clearance asked, the old pose is kept: 25 cm from the centroid
+    T0 = clear_pose(obj, np.zeros((0, 3)), toward=np.zeros(3), distance_m=0.25, clearance_m=0.1,
+                    object_clearance_m=0.0)
+    assert abs(np.linalg.norm(T0[:3, 3] - obj.mean(0)) - 0.25) < 1e-6
+
+
 def test_rrt_validity_refuses_states_past_its_deadline():
     import time
 
