@@ -274,21 +274,3 @@ def clear_pose(object_points: np.ndarray, hand_points: np.ndarray, toward: np.nd
             T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, p
             return T
     return None
-    c = obj.mean(axis=0)
-    d = np.asarray(toward, dtype=np.float64) - c
-    d[2] = 0.0  # back off horizontally, toward the robot
-    if np.linalg.norm(d) < 1e-6:
-        d = np.array([-1.0, 0.0, 0.0])
-    d /= np.linalg.norm(d)
-    z = -d
-    y = np.cross(z, [0.0, 0.0, 1.0])
-    y /= np.linalg.norm(y)
-    x = np.cross(y, z)
-    hand = np.asarray(hand_points, dtype=np.float64).reshape(-1, 3)
-    for extra in np.arange(0.0, 0.31, 0.05):
-        p = c + (distance_m + extra) * d
-        if not len(hand) or np.min(np.linalg.norm(hand - p, axis=1)) >= clearance_m:
-            T = np.eye(4)
-            T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, p
-            return T
-    return None
