@@ -408,6 +408,24 @@ class RobotChecker:
             return np.stack([self.q, q_goal])
         return None
 
+    def rest_of_path_free(self, path: np.ndarray, slack: float = 0.0) -> bool:
+        """True when what is left of ``path`` (K, 7), from the current configuration on, keeps
+        the path clearance (`_path_validity`) from this update's hand points: the straight line
+        from here to the waypoint after the nearest one, then the path's own segments.
+
+        The arm following a checked path lies on it, so this is that path's check redone against
+        the hand as it is now (a new joint path from here, as `straight_path` checks, may end at
+        another IK solution and fail where this one is still clear)."""
+        from common.robot import paths
+
+        path = np.asarray(path, dtype=np.float64).reshape(-1, 7)
+        if not len(path):
+            return False
+        k = int(np.argmin(np.max(np.abs(path - self.q), axis=1)))
+        rest = np.concatenate([self.q[None], path[min(k + 1, len(path) - 1):]])
+        ok = self._path_validity(slack)
+        return all(paths.straight_line_free(a, b, ok, step=self.p.path_step_rad) for a, b in zip(rest[:-1], rest[1:]))
+
     def via_path(self, q_goal: np.ndarray, slack: float = 0.0) -> np.ndarray | None:
         """A detour of two straight segments through one waypoint (`paths.via_point_path`), or None.
 

@@ -236,32 +236,41 @@ class Planner:
     def _watch_progress(self, now_ns: int, decision: Decision, sel: Selection | None, obs: Observation,
                         q: np.ndarray | None) -> None:
         """Latch a stalled approach onto its checked straight joint path (`progress.py`), and
-        release it once the arm is at the path's end (RMPflow takes the last centimetres) or the
-        choice changes."""
+        release it once the arm is at the path's end (RMPflow takes the last centimetres), the
+        choice changes, or what is left of the path is no longer clear of the hand.
+
+        While latched, a tick whose checks do not pass the choice (it is only held: a tick's hand
+        noise, a new IK solution of the standoff from here) keeps the path as long as the rest of
+        it keeps the path clearance from this tick's hand points; so does a pause or a stale
+        robot state (the arm holds still; body tracking loses the hand for a few frames now and
+        then). Seen: the path given up 0.2 s after it started, every time, and RMPflow back in
+        the same joint-limit trap 7 cm short of the standoff until the episode timed out.
+        """
+        if decision.action in ("pause", "hold_stale"):
+            return  # the arm holds where it is, on the path: take it up again afterwards
         if decision.action != "approach":
             self._progress.reset()
             self._stalled = None
             return
-        if self._stalled is not None and (sel is None or not sel.found or sel.key != self._stalled
-                                          or sel.path_kind != "straight"):
-            # another choice, or this tick's checks did not pass the straight line from here
-            # (the hand moved; the choice is only held): back to RMPflow, which avoids the hand
-            # points as it goes (a joint path does not), or to the detour or RRT logic
+        if self._stalled is not None:
+            following = (sel is not None and sel.found and sel.key == self._stalled
+                         and sel.path_kind in ("straight", HELD)
+                         and self._follow is not None and self._follow[0] == self._stalled)
+            at_end = following and q is not None and float(np.max(np.abs(q - self._follow[1][-1]))) < 0.02
+            if following and not at_end and (
+                    sel.path_kind == "straight"  # this tick's checks passed the line from here
+                    or self.checker.rest_of_path_free(self._follow[1], self.checker.p.clearance_hysteresis_m)):
+                if sel.path_kind == HELD:
+                    self.metrics.count("follow_path_kept")
+                return
+            # at the end of the path, another choice, or the hand moved into what is left of it:
+            # back to RMPflow, which avoids the hand points as it goes (a joint path does not),
+            # or to the detour or RRT logic
             self._stalled, self._follow = None, None
             self._progress.reset()
             return
         if sel is None or not sel.found or obs.standoff_pos_err_m is None:
-            return
-        if self._stalled is not None:
-            # still straight from where the arm is now, which lies on the path it follows: the
-            # rest of that path is the line this tick's checks passed
-            done = (q is not None and self._follow is not None and self._follow[0] == self._stalled
-                    and float(np.max(np.abs(q - self._follow[1][-1]))) < 0.02)
-            if done:
-                self._stalled, self._follow = None, None
-                self._progress.reset()
-            return
-        # (a held choice has no standoff error: it returned above)
+            return  # (a held choice has no standoff error)
         err = obs.standoff_pos_err_m + 0.1 * (obs.standoff_rot_err_rad or 0.0)
         far = obs.standoff_pos_err_m > self.task.params.at_standoff_pos_m
         stalled = self._progress.update(now_ns * 1e-9, sel.key, err) and far

@@ -638,14 +638,62 @@ def test_a_stalled_approach_follows_the_checked_joint_path_to_its_end(planner):
     assert out3.decision.action == "grasp" and out3.command.mode == "grasp_line"
 
 
-def test_a_stalled_approach_whose_straight_line_is_blocked_goes_back_to_rmpflow(planner, monkeypatch):
+def test_a_stalled_approach_keeps_its_path_through_a_tick_whose_checks_fail(planner, monkeypatch):
     out, t = run(planner, 14 + 24)
     assert out.command.mode == "follow_path" and planner._stalled is not None
-    # the hand moved: this tick's checks find no straight line from here (no detour, no RRT)
+    path = np.asarray(out.command.path)
+    # this tick's checks find no straight line from here (an IK solution elsewhere, a tick's
+    # hand noise): the choice is held, and what is left of the path is still clear of the hand
     monkeypatch.setattr(planner.checker, "straight_path", lambda q_goal, slack=0.0: None)
     monkeypatch.setattr(planner.checker, "rrt_path", lambda q_goal, slack=0.0: None)
     out, t = run(planner, 1, t0=t)
+    assert out.selection.path_kind == "held"
+    assert out.command.mode == "follow_path" and planner._stalled is not None
+    np.testing.assert_array_equal(np.asarray(out.command.path), path)
+    assert planner.metrics.counters.get("follow_path_kept", 0) == 1
+
+
+def test_a_stalled_approach_takes_its_path_up_again_after_a_pause(planner):
+    out, t = run(planner, 14 + 24)
+    assert out.command.mode == "follow_path"
+    path = np.asarray(out.command.path)
+    # body tracking lost the hand for a moment: vision goes stale, the arm holds
+    old = t - 500 * MS
+    out = planner.tick(t, scene.grasp_set(old), scene.clouds(old), scene.robot_state(t, planner.q_home, planner.kin))
+    assert out.decision.action == "pause" and out.command.mode == "hold"
+    out, t = run(planner, 1, t0=t + 66 * MS)
+    assert out.decision.action == "approach" and out.command.mode == "follow_path"
+    np.testing.assert_array_equal(np.asarray(out.command.path), path)
+    assert planner.metrics.counters.get("approach_stalled", 0) == 1
+
+
+def test_a_stalled_approach_whose_path_is_blocked_goes_back_to_rmpflow(planner, monkeypatch):
+    out, t = run(planner, 14 + 24)
+    assert out.command.mode == "follow_path" and planner._stalled is not None
+    # the hand moved into the rest of the path: no straight line from here, and the path is not
+    # clear either
+    monkeypatch.setattr(planner.checker, "straight_path", lambda q_goal, slack=0.0: None)
+    monkeypatch.setattr(planner.checker, "rrt_path", lambda q_goal, slack=0.0: None)
+    monkeypatch.setattr(planner.checker, "rest_of_path_free", lambda path, slack=0.0: False)
+    out, t = run(planner, 1, t0=t)
     assert out.command.mode != "follow_path" and planner._stalled is None
+
+
+def test_the_rest_of_a_path_is_checked_from_where_the_arm_is(shared_checker):
+    chk = shared_checker
+    q_a = np.asarray(chk.kin.limits.q_home, dtype=np.float64)
+    q_b = q_a + np.array([0.6, 0.3, 0.0, 0.3, 0.0, 0.0, 0.0])
+    path = np.stack([q_a + (q_b - q_a) * u for u in np.linspace(0.0, 1.0, 9)])
+    far = np.array([[2.0, 2.0, 2.0]])
+    chk.update(q_a, far)
+    assert chk.rest_of_path_free(path)
+    # a hand point on the tcp where the path passes three quarters of the way
+    on_path = chk.kin.fk(path[6], "tcp")[:3, 3][None]
+    chk.update(q_a, on_path)
+    assert not chk.rest_of_path_free(path)
+    # the arm past that point: only what is left counts
+    chk.update(path[7], on_path)
+    assert chk.rest_of_path_free(path)
 
 
 def test_at_the_standoff_on_a_branch_the_line_cannot_be_walked_from_it_follows_the_path_first(planner, monkeypatch):
