@@ -68,6 +68,20 @@ class SelfFilterConfig(BaseModel):
     enabled: bool = True
     margin_m: float = Field(default=0.02, ge=0.0, description="points nearer than this to a robot sphere are dropped")
     state_max_age_ms: float = Field(default=100.0, gt=0.0, description="older robot state is not trusted")
+    remember_hidden: bool = Field(
+        default=True,
+        description="keep the hand and object points of earlier frames that the arm now hides from the camera "
+                    "(services/perception/memory.py; ours: the arm hid half a held box and the grasp closed on its "
+                    "edge; false = the paper's per-frame clouds)")
+    hidden_max_age_s: float = Field(default=2.0, gt=0.0, description="... a hidden point goes this long after it was last seen")
+    hidden_palm_still_m: float = Field(
+        default=0.08, ge=0.0, description="... all go once the giver's palm has moved this far since (its keypoint jitters by 2-4 cm)")
+    hidden_moved_share: float = Field(
+        default=0.3, gt=0.0, le=1.0,
+        description="... all go once the camera sees past this share of the remembered points it can check (the object moved)")
+    hidden_margin_m: float = Field(
+        default=0.02, ge=0.0,
+        description="... a point is hidden when the robot's surface at its pixel is nearer than it by this (and seen past when farther)")
     require_state: bool = Field(
         default=False,
         description="true: publish nothing without fresh robot state; false: publish unfiltered and count no_robot_state",

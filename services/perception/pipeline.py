@@ -11,7 +11,8 @@ decoded messages, the bench and the tools call it directly. Steps, each in `clou
    few points remain (dark or shiny surfaces: the paper's first failure case);
 4. segment the hand in the ROI and label each cropped point hand or object;
 5. move the points to base, drop the robot's own points (the gripper enters the crop during the
-   approach and must never be taken for the object), voxel-downsample;
+   approach and must never be taken for the object), voxel-downsample, and add the points of
+   earlier frames that the arm now hides from the camera (`memory.py`);
 6. ``no_object_points`` when too few object points remain.
 
 A frame that fails any step yields a `CloudResult` with ``reason`` set and no clouds to publish.
@@ -41,6 +42,7 @@ from services.perception.cloud import (
     voxel_downsample,
 )
 from services.perception.config import CropConfig, SelfFilterConfig
+from services.perception.memory import MemoryParams, OcclusionMemory
 from services.perception.segment import SegInput, Segmenter
 
 REASONS = ("bad_frame", "no_body", "no_palm", "no_depth", "no_object_points")
@@ -90,6 +92,7 @@ class CloudResult:
     pixels: np.ndarray | None = None
     is_hand: np.ndarray | None = None
     kept: np.ndarray | None = None
+    n_hidden: int = 0  # points of earlier frames added because the robot hides them now (memory.py)
 
 
 def decode_color(img: m.Image) -> np.ndarray | None:
@@ -207,6 +210,10 @@ class Extractor:
         self.self_filter = self_filter or SelfFilterConfig()
         self.robot_distance = robot_distance
         self.tip_filter = tip_filter
+        sf = self.self_filter
+        params = MemoryParams(sf.hidden_max_age_s, sf.hidden_palm_still_m, sf.hidden_margin_m, sf.hidden_moved_share)
+        self.hand_memory = OcclusionMemory(params)
+        self.object_memory = OcclusionMemory(params)
 
     def process(self, frame: m.RgbdFrame, body: m.BodyFrame | None, robot_q: np.ndarray | None = None) -> CloudResult:
         t0 = time.perf_counter()
@@ -249,11 +256,21 @@ class Extractor:
         keep = np.ones(len(pts), dtype=bool)
         if c.min_z_base_m is not None:
             keep &= pts[:, 2] >= c.min_z_base_m
+        near_robot = None
         if sf.enabled and robot_q is not None and self.robot_distance is not None and len(pts):
-            robot = self.robot_distance(np.asarray(robot_q, dtype=np.float64), pts) <= sf.margin_m
+            q_robot, dist = np.asarray(robot_q, dtype=np.float64), self.robot_distance
+
+            def near_robot(p: np.ndarray) -> np.ndarray:
+                return dist(q_robot, p) <= sf.margin_m if len(p) else np.zeros(0, dtype=bool)
+
+            robot = near_robot(pts)
             n_robot = int((robot & keep).sum())
             keep &= ~robot
+        palm_base = T_base_cam @ palm_frame(kp, kp["palm"])
+        remember = near_robot if sf.remember_hidden else None
         hand = voxel_downsample(pts[is_hand & keep], c.voxel_m)
+        hand, n_hidden_hand = self.hand_memory.update(hand, frame.header.stamp_ns, palm_base, frame.depth, cam,
+                                                      T_base_cam, remember)
         smoothed = self.tip_filter.update(kp, frame.header.stamp_ns) if self.tip_filter is not None else kp
         tips = [smoothed[k] for k in TIPS if k in smoothed]
         if c.fingertip_radius_m > 0 and tips:
@@ -264,7 +281,8 @@ class Extractor:
                 tip_pts = tip_pts[tip_pts[:, 2] >= c.min_z_base_m]
             hand = np.concatenate([hand, tip_pts.astype(hand.dtype, copy=False)])
         obj = voxel_downsample(pts[~is_hand & keep], c.voxel_m)
-        palm_base = T_base_cam @ palm_frame(kp, kp["palm"])
+        obj, n_hidden_obj = self.object_memory.update(obj, frame.header.stamp_ns, palm_base, frame.depth, cam,
+                                                      T_base_cam, remember)
         timings["clouds"] = (time.perf_counter() - t2) * 1e3
         reason = None
         detail = ""
@@ -273,7 +291,7 @@ class Extractor:
             detail = f"{len(obj)} object points after labelling and self-filtering"
         return CloudResult(
             reason, hand, obj, palm_base, crop.roi, mask, len(crop.points), crop.flying, n_robot, detail, timings,
-            crop.pixels, is_hand, keep,
+            crop.pixels, is_hand, keep, n_hidden_hand + n_hidden_obj,
         )
 
 

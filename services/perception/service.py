@@ -150,6 +150,8 @@ class PerceptionService(Service):
         self.metrics.count("published")
         if res.n_robot:
             self.metrics.count("robot_points_removed", res.n_robot)
+        if res.n_hidden:
+            self.metrics.count("hidden_points_kept", res.n_hidden)
         self.metrics.latency_ms((self.clock.now_ns() - stamp) * 1e-6)
 
 
