@@ -68,11 +68,14 @@ class SelfFilterConfig(BaseModel):
     enabled: bool = True
     margin_m: float = Field(default=0.02, ge=0.0, description="points nearer than this to a robot sphere are dropped")
     state_max_age_ms: float = Field(default=100.0, gt=0.0, description="older robot state is not trusted")
-    remember_hidden: bool = Field(
-        default=True,
-        description="keep the hand and object points of earlier frames that the arm now hides from the camera "
-                    "(services/perception/memory.py; ours: the arm hid half a held box and the grasp closed on its "
-                    "edge; false = the paper's per-frame clouds)")
+    remember_hidden_hand: bool = Field(
+        default=False,
+        description="keep the hand points of earlier frames that the arm now hides from the camera "
+                    "(services/perception/memory.py; off by default: measured worse, see services/perception/README.md)")
+    remember_hidden_object: bool = Field(
+        default=False,
+        description="... and the object points (off by default: the kept near part of an object stops the planner's "
+                    "push, and the shallower pinches slid out)")
     hidden_max_age_s: float = Field(default=2.0, gt=0.0, description="... a hidden point goes this long after it was last seen")
     hidden_palm_still_m: float = Field(
         default=0.08, ge=0.0, description="... all go once the giver's palm has moved this far since (its keypoint jitters by 2-4 cm)")

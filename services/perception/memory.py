@@ -18,6 +18,10 @@ remembered point goes when it is older than ``max_age_s`` since it was last seen
 robot is where it was (the gripper has arrived); all go when the object has moved: the camera
 sees past more than ``moved_share`` of the remembered points it can check, or the giver's palm
 keypoint is ``palm_still_m`` from where it was.
+
+Off by default (`SelfFilterConfig.remember_hidden_hand`, `remember_hidden_object`): measured
+worse on the household suite, and the kept near part of an object shortens the planner's push
+(services/perception/README.md).
 """
 
 from __future__ import annotations

@@ -11,8 +11,8 @@ decoded messages, the bench and the tools call it directly. Steps, each in `clou
    few points remain (dark or shiny surfaces: the paper's first failure case);
 4. segment the hand in the ROI and label each cropped point hand or object;
 5. move the points to base, drop the robot's own points (the gripper enters the crop during the
-   approach and must never be taken for the object), voxel-downsample, and add the points of
-   earlier frames that the arm now hides from the camera (`memory.py`);
+   approach and must never be taken for the object), voxel-downsample, and, when the config
+   asks (off by default), add the points of earlier frames that the arm now hides (`memory.py`);
 6. ``no_object_points`` when too few object points remain.
 
 A frame that fails any step yields a `CloudResult` with ``reason`` set and no clouds to publish.
@@ -42,7 +42,7 @@ from services.perception.cloud import (
     voxel_downsample,
 )
 from services.perception.config import CropConfig, SelfFilterConfig
-from services.perception.memory import MemoryParams, OcclusionMemory
+from services.perception.memory import MemoryParams, NearRobot, OcclusionMemory
 from services.perception.segment import SegInput, Segmenter
 
 REASONS = ("bad_frame", "no_body", "no_palm", "no_depth", "no_object_points")
@@ -256,21 +256,21 @@ class Extractor:
         keep = np.ones(len(pts), dtype=bool)
         if c.min_z_base_m is not None:
             keep &= pts[:, 2] >= c.min_z_base_m
-        near_robot = None
+        near_robot: NearRobot | None = None
         if sf.enabled and robot_q is not None and self.robot_distance is not None and len(pts):
             q_robot, dist = np.asarray(robot_q, dtype=np.float64), self.robot_distance
 
-            def near_robot(p: np.ndarray) -> np.ndarray:
+            def within_margin(p: np.ndarray) -> np.ndarray:
                 return dist(q_robot, p) <= sf.margin_m if len(p) else np.zeros(0, dtype=bool)
 
+            near_robot = within_margin
             robot = near_robot(pts)
             n_robot = int((robot & keep).sum())
             keep &= ~robot
         palm_base = T_base_cam @ palm_frame(kp, kp["palm"])
-        remember = near_robot if sf.remember_hidden else None
         hand = voxel_downsample(pts[is_hand & keep], c.voxel_m)
         hand, n_hidden_hand = self.hand_memory.update(hand, frame.header.stamp_ns, palm_base, frame.depth, cam,
-                                                      T_base_cam, remember)
+                                                      T_base_cam, near_robot if sf.remember_hidden_hand else None)
         smoothed = self.tip_filter.update(kp, frame.header.stamp_ns) if self.tip_filter is not None else kp
         tips = [smoothed[k] for k in TIPS if k in smoothed]
         if c.fingertip_radius_m > 0 and tips:
@@ -282,7 +282,7 @@ class Extractor:
             hand = np.concatenate([hand, tip_pts.astype(hand.dtype, copy=False)])
         obj = voxel_downsample(pts[~is_hand & keep], c.voxel_m)
         obj, n_hidden_obj = self.object_memory.update(obj, frame.header.stamp_ns, palm_base, frame.depth, cam,
-                                                      T_base_cam, remember)
+                                                      T_base_cam, near_robot if sf.remember_hidden_object else None)
         timings["clouds"] = (time.perf_counter() - t2) * 1e3
         reason = None
         detail = ""

@@ -293,3 +293,29 @@ def test_the_tip_filter_averages_a_still_grip_and_starts_over_when_the_grip_move
     later = {"palm": palm, "thumb": thumb}
     assert np.allclose(f.update(later, 80 * 66_000_000)["thumb"], thumb)
     assert f.update(later | {"hand_tip": thumb}, 81 * 66_000_000).keys() == {"thumb", "hand_tip"}
+
+
+def test_the_occlusion_memory_is_wired_to_its_switches():
+    """With the switch on, object points seen in one frame and hidden by the robot in the next
+    stay in the cloud (services/perception/memory.py); off (the default) they do not."""
+    from services.perception.config import SelfFilterConfig
+
+    bare, robot_scene = syn.hand_scene(), syn.hand_scene(with_robot=True)
+    f1, b1, lab1 = syn.frame_messages(bare, T_base_cam=T_BASE_CAM)
+    f2, b2, lab2 = syn.frame_messages(robot_scene, T_base_cam=T_BASE_CAM)
+    f2 = f2.model_copy(update={"header": m.Header(stamp_ns=f1.header.stamp_ns + 66_000_000)})
+    robot = np.array([transform_points(T_BASE_CAM, c[None])[0] for c, r, k in robot_scene.spheres if k == syn.ROBOT])
+    radii = np.array([r for c, r, k in robot_scene.spheres if k == syn.ROBOT])
+
+    def robot_distance(q, pts):
+        return (np.linalg.norm(pts[:, None] - robot[None], axis=-1) - radii).min(axis=1)
+
+    counts = {}
+    for on in (False, True):
+        seg = TruthSegmenter(lab1)
+        ex = Extractor(seg, CropConfig(voxel_m=0.0, flying_filter=False, fingertip_radius_m=0.0),
+                       SelfFilterConfig(remember_hidden_object=on), robot_distance)
+        ex.process(f1, b1, np.zeros(7))
+        seg.labels = lab2
+        counts[on] = ex.process(f2, b2, np.zeros(7)).n_hidden
+    assert counts[False] == 0 and counts[True] > 0
