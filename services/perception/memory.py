@@ -31,7 +31,7 @@ from typing import Callable
 
 import numpy as np
 
-from services.perception.cloud import CameraModel, transform_points
+from services.perception.cloud import CameraModel, project, transform_points
 
 # (points (N, 3) base) -> (N,) bool: within the robot margin of the robot's collision model now
 NearRobot = Callable[[np.ndarray], np.ndarray]
@@ -71,8 +71,9 @@ def look(points: np.ndarray, depth_mm: np.ndarray, cam: CameraModel, T_base_cam:
     front = z > 1e-3
     u = np.full(len(pts), -1, dtype=np.int64)
     v = np.full(len(pts), -1, dtype=np.int64)
-    u[front] = np.round(cam.fx * p_cam[front, 0] / z[front] + cam.cx).astype(np.int64)
-    v[front] = np.round(cam.fy * p_cam[front, 1] / z[front] + cam.cy).astype(np.int64)
+    if front.any():
+        uv = np.round(project(p_cam[front], cam)).astype(np.int64)
+        u[front], v[front] = uv[:, 0], uv[:, 1]
     on = front & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
     d = np.zeros(len(pts), dtype=np.float64)
     d[on] = depth_mm[v[on], u[on]].astype(np.float64) * 1e-3
