@@ -297,7 +297,7 @@ def test_the_tip_filter_averages_a_still_grip_and_starts_over_when_the_grip_move
 
 def test_the_occlusion_memory_is_wired_to_its_switches():
     """With the switch on, object points seen in one frame and hidden by the robot in the next
-    stay in the cloud (services/perception/memory.py); off (the default) they do not."""
+    stay in the cloud (services/perception/memory.py); off (the object's default) they do not."""
     from services.perception.config import SelfFilterConfig
 
     bare, robot_scene = syn.hand_scene(), syn.hand_scene(with_robot=True)
@@ -314,7 +314,7 @@ def test_the_occlusion_memory_is_wired_to_its_switches():
     for on in (False, True):
         seg = TruthSegmenter(lab1)
         ex = Extractor(seg, CropConfig(voxel_m=0.0, flying_filter=False, fingertip_radius_m=0.0),
-                       SelfFilterConfig(remember_hidden_object=on), robot_distance)
+                       SelfFilterConfig(remember_hidden_hand=False, remember_hidden_object=on), robot_distance)
         ex.process(f1, b1, np.zeros(7))
         seg.labels = lab2
         counts[on] = ex.process(f2, b2, np.zeros(7)).n_hidden
