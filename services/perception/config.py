@@ -69,10 +69,11 @@ class SelfFilterConfig(BaseModel):
     margin_m: float = Field(default=0.02, ge=0.0, description="points nearer than this to a robot sphere are dropped")
     state_max_age_ms: float = Field(default=100.0, gt=0.0, description="older robot state is not trusted")
     remember_hidden_hand: bool = Field(
-        default=True,
+        default=False,
         description="keep the hand points of earlier frames that the arm now hides from the camera, so the planner's "
                     "clearances and grasping's hand filter still see fingers behind the arm "
-                    "(services/perception/memory.py; ours; false = the paper's per-frame clouds)")
+                    "(services/perception/memory.py; ours, off by default until measured over whole suites; "
+                    "false = the paper's per-frame clouds)")
     remember_hidden_object: bool = Field(
         default=False,
         description="... and the object points (off by default: the kept near part of an object stops the planner's "

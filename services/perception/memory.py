@@ -19,9 +19,10 @@ robot is where it was (the gripper has arrived); all go when the object has move
 sees past more than ``moved_share`` of the remembered points it can check, or the giver's palm
 keypoint is ``palm_still_m`` from where it was.
 
-The pipeline runs it on the hand cloud by default (`SelfFilterConfig.remember_hidden_hand`);
-on the object cloud only when asked (`remember_hidden_object`): the kept near part of an object
-shortens the planner's push (services/perception/README.md).
+The pipeline runs it only when asked (`SelfFilterConfig.remember_hidden_hand`,
+`remember_hidden_object`, both off by default): the kept near part of an object shortens the
+planner's push, and the hand memory is not yet measured over whole suites
+(services/perception/README.md).
 """
 
 from __future__ import annotations

@@ -11,8 +11,8 @@ decoded messages, the bench and the tools call it directly. Steps, each in `clou
    few points remain (dark or shiny surfaces: the paper's first failure case);
 4. segment the hand in the ROI and label each cropped point hand or object;
 5. move the points to base, drop the robot's own points (the gripper enters the crop during the
-   approach and must never be taken for the object), voxel-downsample, and add the hand points
-   (and, when asked, the object points) of earlier frames that the arm now hides (`memory.py`);
+   approach and must never be taken for the object), voxel-downsample, and, when the config
+   asks (off by default), add the points of earlier frames that the arm now hides (`memory.py`);
 6. ``no_object_points`` when too few object points remain.
 
 A frame that fails any step yields a `CloudResult` with ``reason`` set and no clouds to publish.
