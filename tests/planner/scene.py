@@ -57,3 +57,17 @@ def robot_state(stamp_ns: int, q, kin, width: float = 0.08, grasped: bool = Fals
     q = np.asarray(q, np.float64)
     return m.RobotState(header=m.Header(stamp_ns=stamp_ns), q=q, dq=np.zeros(7), gripper_width=width,
                         grasped=grasped, ee_pose=matrix_to_pose(kin.fk(q, "tcp")))
+
+
+MS = 1_000_000
+T0 = 10**12  # the scene's clock starts here (ns)
+
+
+def run(planner, n, t0=T0, dt_ms=66, q=None, **kw):
+    """n planner ticks dt_ms apart on this scene, the arm at q (home by default): (last result, next t)."""
+    q = planner.q_home if q is None else q
+    out, t = None, t0
+    for _ in range(n):
+        out = planner.tick(t, grasp_set(t), clouds(t), robot_state(t, q, planner.kin), **kw)
+        t += dt_ms * MS
+    return out, t
