@@ -182,7 +182,9 @@ def via_point_path(q0: np.ndarray, q1: np.ndarray, waypoints: np.ndarray, is_fre
     return np.stack([q0, W[int(np.flatnonzero(alive)[0])], q1])
 
 
-def _path_free(path: np.ndarray, is_free: IsFree, step: float) -> bool:
+def path_free(path: np.ndarray, is_free: IsFree, step: float = DEFAULT_STEP) -> bool:
+    """True if every state on the joint-space polyline ``path`` (K, 7), each segment at ``step``
+    resolution, is free."""
     return _all_free(np.concatenate([interpolate(a, b, step) for a, b in zip(path[:-1], path[1:])]),
                      is_free)
 
@@ -258,7 +260,7 @@ def rrt_connect(q0: np.ndarray, q1: np.ndarray, is_free: IsFree, time_limit: flo
     path[0], path[-1] = q0, q1
     if simplify:
         path = shortcut(path, is_free, step, deadline)
-    if not _path_free(path, is_free, step):
+    if not path_free(path, is_free, step):
         return result(False, empty, "path failed re-check")
     return result(True, path, "planned")
 
@@ -311,6 +313,6 @@ def cartesian_line(kin: PandaKinematics, q_start: np.ndarray, T_start: np.ndarra
         if np.abs(sol.q[0] - q_prev).max() > max_joint_step:
             return CartesianPath(False, qs[:k], poses, f"joint jump before waypoint {k}")
         qs[k] = q_prev = sol.q[0]
-    if is_free is not None and not _path_free(qs, is_free, DEFAULT_STEP):
+    if is_free is not None and not path_free(qs, is_free, DEFAULT_STEP):
         return CartesianPath(False, qs, poses, "collision on the line")
     return CartesianPath(True, qs, poses, "")

@@ -423,8 +423,7 @@ class RobotChecker:
             return False
         k = int(np.argmin(np.max(np.abs(path - self.q), axis=1)))
         rest = np.concatenate([self.q[None], path[min(k + 1, len(path) - 1):]])
-        ok = self._path_validity(slack)
-        return all(paths.straight_line_free(a, b, ok, step=self.p.path_step_rad) for a, b in zip(rest[:-1], rest[1:]))
+        return paths.path_free(rest, self._path_validity(slack), step=self.p.path_step_rad)
 
     def via_path(self, q_goal: np.ndarray, slack: float = 0.0) -> np.ndarray | None:
         """A detour of two straight segments through one waypoint (`paths.via_point_path`), or None.
