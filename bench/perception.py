@@ -9,7 +9,9 @@ Prints one JSON object. Per segmenter (the light and ResNet-50 FCNs; the light o
 the skeleton's neighbourhood, OR'd with the skeleton capsules: the service default, also shown
 ungated; and the non-learned depth fallback): ``hand_iou`` (hand points, crop-level),
 ``hand_as_object`` (share of true hand points labelled object), ``object_kept`` (share of true
-object points published as object), ``fps_360p`` / ``fps_720p`` and ``p50_ms`` (360p). A network
+object points published as object), ``object_cloud_background`` (share of the published object
+cloud's points that the sim's truth labels background: depth read where neither hand nor object
+is, e.g. round a silhouette), ``fps_360p`` / ``fps_720p`` and ``p50_ms`` (360p). A network
 without a trained checkpoint is timed with random weights and its quality fields are null.
 Top-level fields repeat the service's default segmenter (the light net when its checkpoint
 exists, else the fallback).
@@ -38,7 +40,7 @@ from services.perception.config import DEFAULT_MODEL, CropConfig, NetConfig, Per
 from services.perception.pipeline import Extractor  # noqa: E402
 from services.perception.segment import DepthSegmenter, NetSegmenter, UnionSegmenter, make_segmenter  # noqa: E402
 
-HAND, OBJECT, ROBOT = 1, 2, 3
+BACKGROUND, HAND, OBJECT, ROBOT = 0, 1, 2, 3  # sim/truth labels (common.messages.GroundTruth)
 
 
 def synthetic_frames(width: int, height: int, n: int, seed: int):
@@ -72,6 +74,7 @@ def quality(ex: Extractor, frames) -> dict:
     hand_total = hand_as_obj = obj_total = obj_kept = 0
     reasons: dict[str, int] = {}
     robot_total = robot_kept = 0
+    cloud_total = cloud_background = 0
     for data, body, truth, q in frames:
         frame = codec.decode(data, m.RgbdFrame)
         res = ex.process(frame, body, q)
@@ -89,12 +92,16 @@ def quality(ex: Extractor, frames) -> dict:
         obj_total += int((t == OBJECT).sum())
         obj_kept += int((~pred_hand & res.kept & (t == OBJECT)).sum())
         robot_total += int((t == ROBOT).sum())
+        in_cloud = ~pred_hand & res.kept
+        cloud_total += int(in_cloud.sum())
+        cloud_background += int((in_cloud & (t == BACKGROUND)).sum())
         robot_kept += int((~pred_hand & res.kept & (t == ROBOT)).sum())
     return {
         "hand_iou": tp / max(tp + fp + fn, 1),
         "hand_as_object": hand_as_obj / max(hand_total, 1),
         "object_kept": obj_kept / max(obj_total, 1),
         "robot_as_object": robot_kept / max(robot_total, 1) if robot_total else None,
+        "object_cloud_background": cloud_background / max(cloud_total, 1),
         "frames": reasons,
     }
 
@@ -176,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, (seg, trained) in segmenters.items():
         ex = Extractor(seg, crop, robot_distance=robot_distance)
         row: dict = {"trained": trained}
-        q = quality(ex, qual_frames) if trained else {"hand_iou": None, "hand_as_object": None, "object_kept": None}
+        q = quality(ex, qual_frames) if trained else {"hand_iou": None, "hand_as_object": None, "object_kept": None,
+                                                      "object_cloud_background": None}
         row["frames_used"] = len(qual_frames)
         row.update(q)
         for res_name, frames in speed_frames.items():
@@ -193,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         out["segmenters"][name] = row
     default = "light+skeleton" if segmenters.get("light", (None, False))[1] else "depth_fallback"
     out["default_segmenter"] = default
-    for k in ("hand_iou", "hand_as_object", "object_kept", "fps_360p", "fps_720p", "p50_ms"):
+    for k in ("hand_iou", "hand_as_object", "object_kept", "object_cloud_background", "fps_360p", "fps_720p", "p50_ms"):
         out[k] = out["segmenters"][default][k]
     print(json.dumps(out, indent=1))
     return 0

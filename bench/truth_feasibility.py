@@ -35,7 +35,7 @@ from common import codec  # noqa: E402
 from common import messages as m  # noqa: E402
 from common.geometry import matrix_to_pose  # noqa: E402
 
-HAND = 1
+OBJECT = 2  # sim/truth label (common.messages.GroundTruth)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,7 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     from services.planner.planner import Planner
 
     class TruthSegmenter(Segmenter):
-        """The sim's hand labels of the crop's region, at the crop's resolution."""
+        """The sim's labels of the crop's region, at the crop's resolution: everything but the
+        object is hand (a depth reading at a silhouette can be labelled background; before the
+        hole filling's fix, 21 Dec, a ring of them round the hand was a third of the object
+        cloud here, and "truth" fed grasping points that were not on the object)."""
 
         name = "truth"
         labels: np.ndarray | None = None
@@ -72,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             h, w = inp.depth_m.shape
             if t.shape != (h, w):
                 t = cv2.resize(t.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
-            return t == HAND
+            return t != OBJECT
 
     frames = perception_bench.recording_frames(args.recording, args.frames, args.every)
     if not frames:

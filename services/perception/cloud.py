@@ -151,6 +151,22 @@ def flying_pixels(depth_m: np.ndarray, jump_m: float, rel: float) -> np.ndarray:
     return out & (d > 0.0)
 
 
+def _between_readings(valid: np.ndarray, reach: int) -> np.ndarray:
+    """(h, w) True where a valid reading lies within ``reach`` cells on both sides of the pixel
+    along one of the four lines through it (the row, the column or a diagonal)."""
+    h, w = valid.shape
+    pad = np.pad(valid, reach)
+    out = np.zeros((h, w), dtype=bool)
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        fwd = np.zeros((h, w), dtype=bool)
+        back = np.zeros((h, w), dtype=bool)
+        for k in range(1, reach + 1):
+            fwd |= pad[reach + k * dy:reach + k * dy + h, reach + k * dx:reach + k * dx + w]
+            back |= pad[reach - k * dy:reach - k * dy + h, reach - k * dx:reach - k * dx + w]
+        out |= fwd & back
+    return out
+
+
 def fill_holes(depth_m: np.ndarray, missing: np.ndarray, window: int, min_valid: int, max_std_m: float) -> np.ndarray:
     """Depth with the missing readings of sparsely seen surfaces filled in; the input is unchanged.
 
@@ -159,9 +175,12 @@ def fill_holes(depth_m: np.ndarray, missing: np.ndarray, window: int, min_valid:
     missing pixel (``missing``: the camera gave no reading, not "out of the crop's range") takes
     the mean depth of the valid readings in the ``window`` x ``window`` cells around it when
     there are at least ``min_valid`` of them and their standard deviation is at most
-    ``max_std_m``: one surface seen through holes. Where the window spans two surfaces (the
-    object's edge against the hand or the background) the spread is large and nothing is filled,
-    so no point is invented between surfaces. Box filters: O(pixels), whatever the window."""
+    ``max_std_m``: one surface seen through holes, and when valid readings lie on both sides of
+    it, within the window's width along its row, its column or a diagonal (`_between_readings`).
+    Where the window spans two surfaces (the object's edge against the hand) the spread is large,
+    and where the pixel lies outside a silhouette (against the background, which reads as missing
+    past the camera's range) the surface is on one side only: nothing is filled, so no point is
+    invented beside or between surfaces. Box filters and shifts: O(pixels x window)."""
     d = depth_m.astype(np.float32, copy=True)
     valid = (d > 0.0).astype(np.float32)
     if window < 2 or not missing.any() or not valid.any():
@@ -174,6 +193,14 @@ def fill_holes(depth_m: np.ndarray, missing: np.ndarray, window: int, min_valid:
     mean = s1 / cnt
     var = np.maximum(s2 / cnt - mean * mean, 0.0)
     fill = missing & (n >= min_valid) & (var <= np.float32(max_std_m) ** 2)
+    # ... and only between readings: a missing pixel outside a silhouette (the background past
+    # the camera's range reads as missing too) has its surface on one side only. Filled, such
+    # pixels ringed the hand and the object with points at their depth whose colour shows the
+    # background: 37-57 % of the object cloud of the banana and mayo bottle episodes, 9 % over
+    # the held-out set (services/perception/README.md, "Hole filling"). The reach is the whole
+    # window, not half: a dark mug keeps scattered readings a few cells apart (half the window
+    # kept a quarter of its points, the window three quarters).
+    fill &= _between_readings(valid > 0.0, int(window))
     d[fill] = mean[fill]
     return d
 
@@ -211,6 +238,7 @@ class Crop:
     flying: int  # readings dropped as flying pixels
     depth_m: np.ndarray  # (h, w) float32 depth of the ROI, 0 where invalid, flying or out of range
     filled: int = 0  # missing readings filled by `fill_holes` (before the flying-pixel test)
+    filled_mask: np.ndarray | None = None  # (h, w) bool: the ROI cells `fill_holes` filled
 
 
 @dataclass(frozen=True)
@@ -248,11 +276,12 @@ def crop_sphere(
     # Depth outside the sphere's z-range can never be inside it: mask it before backprojecting.
     raw = depth_mm[roi.slices]
     d = depth_to_meters(raw, max(min_depth_m, float(c[2]) - radius - 0.05), min(max_depth_m, float(c[2]) + radius + 0.05))
-    n_filled = 0
+    n_filled, filled_mask = 0, None
     if hole_fill is not None:
         before = d > 0.0
         d = fill_holes(d, raw == 0, hole_fill.window, hole_fill.min_valid, hole_fill.max_std_m)
-        n_filled = int((d > 0.0).sum() - before.sum())
+        filled_mask = (d > 0.0) & ~before
+        n_filled = int(filled_mask.sum())
     valid = d > 0.0
     n_flying = 0
     if flying_jump_m is not None:
@@ -274,12 +303,41 @@ def crop_sphere(
         flying=n_flying,
         depth_m=d,
         filled=n_filled,
+        filled_mask=filled_mask,
     )
 
 
 def label_points(mask: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     """Hand labels of points from a boolean (h, w) mask and their (row, col) pixels in it."""
     return mask[pixels[:, 0], pixels[:, 1]].astype(bool)
+
+
+def filled_labels(pixels: np.ndarray, is_hand: np.ndarray, filled_mask: np.ndarray, window: int) -> np.ndarray:
+    """Hand labels with each filled point (`fill_holes`) labelled as most of the real readings
+    in its ``window`` are: a filled depth is their surface's, whatever its pixel shows.
+
+    A reading filled between readings of the hand (in a concave corner of its silhouette, in a
+    narrow gap between fingers) lies at the hand's depth while its colour may show what is behind
+    the hand, so the segmenter calls it "not hand" and it would go to the object cloud beside the
+    fingers. With this, 0.2 % of the object cloud of the held-out set is background (9 % before
+    the two hole-filling fixes, services/perception/README.md, "Hole filling").
+    """
+    rows, cols = pixels[:, 0], pixels[:, 1]
+    filled = filled_mask[rows, cols]
+    if not filled.any():
+        return is_hand
+    real = ~filled
+    votes = np.zeros(filled_mask.shape, np.float32)
+    count = np.zeros(filled_mask.shape, np.float32)
+    votes[rows[real & is_hand], cols[real & is_hand]] = 1.0
+    count[rows[real], cols[real]] = 1.0
+    k = (int(window), int(window))
+    votes = cv2.boxFilter(votes, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    count = cv2.boxFilter(count, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    out = is_hand.copy()
+    f = np.flatnonzero(filled)
+    out[f] = 2.0 * votes[rows[f], cols[f]] > count[rows[f], cols[f]]
+    return out
 
 
 def points_to_mask(pixels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -36,6 +36,7 @@ from services.perception.cloud import (
     HoleFill,
     Roi,
     crop_sphere,
+    filled_labels,
     label_points,
     palm_frame,
     transform_points,
@@ -246,6 +247,8 @@ class Extractor:
         inp = SegInput(color=color[crop.roi.slices], depth_m=crop.depth_m, roi=crop.roi, cam=cam, keypoints=kp)
         mask = self.segmenter.mask(inp)
         is_hand = label_points(mask, crop.pixels)
+        if crop.filled_mask is not None:  # a filled reading belongs to the surface it was filled from
+            is_hand = filled_labels(crop.pixels, is_hand, crop.filled_mask, c.hole_fill_window)
         t2 = time.perf_counter()
         timings["segment"] = (t2 - t1) * 1e3
 

@@ -17,6 +17,7 @@ from services.perception.cloud import (
     HoleFill,
     depth_to_meters,
     fill_holes,
+    filled_labels,
     flying_pixels,
     label_points,
     project,
@@ -112,7 +113,7 @@ def test_fill_holes_fills_a_sparsely_seen_surface_and_nothing_between_surfaces()
     d[:, 40:] = np.where(seen, dark, 0.0)
     out = fill_holes(d, d == 0, window=7, min_valid=4, max_std_m=0.004)
     obj = out[:, 44:]
-    assert (obj > 0).mean() > 0.85                              # the dark surface is dense again
+    assert (out[5:-5, 44:-5] > 0).mean() > 0.9                  # the dark surface is dense again
     assert np.abs(obj[obj > 0] - 0.75).max() < 0.004            # at its own depth
     assert (out[:, :40] == d[:, :40]).all()                     # readings are never changed
     # at the edge the window spans both surfaces (5 cm apart): nothing invented between them
@@ -120,6 +121,32 @@ def test_fill_holes_fills_a_sparsely_seen_surface_and_nothing_between_surfaces()
     assert not ((edge > 0.705) & (edge < 0.745)).any()
     # "missing" is the camera's: a reading out of the crop's range is not filled
     assert (fill_holes(d, np.zeros_like(d, bool), 7, 4, 0.004) == d).all()
+    # outside a silhouette the background past the camera's range reads as missing too: with the
+    # surface on one side only, nothing is filled there (it ringed the hand with points whose
+    # colour shows the background, and they went to the object cloud)
+    bare = d.copy()
+    bare[:, 40:] = 0.0
+    ring = fill_holes(bare, bare == 0, window=7, min_valid=4, max_std_m=0.004)
+    assert (ring[:, 40:] == 0).all()
+    # a missing reading inside the surface is still filled
+    holed = bare.copy()
+    holed[30, 20] = 0.0
+    assert fill_holes(holed, holed == 0, 7, 4, 0.004)[30, 20] == pytest.approx(0.70, abs=0.004)
+
+
+def test_filled_readings_take_the_label_of_the_readings_they_were_filled_from():
+    # a 10x10 ROI: hand readings (label hand) on the left, a filled cell among them whose
+    # colour the segmenter called "not hand", and an object's filled cell among object readings
+    rows, cols = np.mgrid[0:10, 0:10]
+    pixels = np.stack([rows.ravel(), cols.ravel()], axis=1)
+    is_hand = pixels[:, 1] < 5
+    filled = np.zeros((10, 10), bool)
+    filled[4, 3] = filled[4, 8] = True
+    seg = is_hand.copy()
+    seg[4 * 10 + 3] = False                      # the segmenter's view of the filled hand cell
+    out = filled_labels(pixels, seg, filled, window=5)
+    assert out[4 * 10 + 3] and not out[4 * 10 + 8]
+    assert (out[~filled.ravel()] == seg[~filled.ravel()]).all()   # real readings keep their label
 
 
 def test_crop_with_hole_fill_keeps_a_dark_object_that_flying_pixels_would_erase():
@@ -138,7 +165,10 @@ def test_crop_with_hole_fill_keeps_a_dark_object_that_flying_pixels_would_erase(
         return int((lab[rows + c.roi.y0, cols + c.roi.x0] == syn.OBJECT).sum())
 
     assert n_object(raw) < 0.1 * n_object(full)        # isolated readings count as flying pixels
-    assert n_object(filled) > 0.8 * n_object(full) and filled.filled > 0
+    # most of it comes back; cells at its silhouette, with the surface on one side only, stay empty
+    assert n_object(filled) > 0.6 * n_object(full) and filled.filled > 0
+    rows, cols = filled.pixels.T
+    assert not (lab[rows + filled.roi.y0, cols + filled.roi.x0] == 0).any()  # 0: background
     # filled points sit on the object's own surface (within 1 cm of the full frame's depth)
     rows, cols = filled.pixels.T
     on_obj = lab[rows + filled.roi.y0, cols + filled.roi.x0] == syn.OBJECT
