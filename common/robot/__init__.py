@@ -6,7 +6,7 @@
     gripper        the hand's frames, geometry and grasp-pose conventions (GraspNet conversion)
     ik             batched damped-least-squares IK; a Trac-IK-like single-target solver
     collision      the robot as spheres: clearance from clouds, tables and itself
-    paths          straight-line checks, RRT-Connect (OMPL), Cartesian lines
+    paths          straight-line checks, RRT-Connect (batched checks), Cartesian lines
 
 Nothing here imports from services/ or talks to the bus.
 """

@@ -1,4 +1,4 @@
-"""Joint-space paths for the Panda: straight-line checks, RRT-Connect (OMPL), Cartesian lines.
+"""Joint-space paths for the Panda: straight-line checks, RRT-Connect, Cartesian lines.
 
 The planner uses these to move between home, standoff poses and the grasp approach (DESIGN.md:
 MotionCommand modes follow_path and grasp_line): `plan_joint_path` tries the straight line first
@@ -9,10 +9,6 @@ the waypoints (ruckig); nothing here knows about velocities.
 A state checker is any callable q (7,) -> bool ("is this configuration free?"); one that also has
 a `batch(Q (N, 7)) -> (N,) bool` method is called once per segment instead of once per state.
 `StateChecker` builds one from the sphere model (clouds, table, self-collision).
-
-OMPL is used through its nanobind bindings (ompl >= 2.0): states come from space.allocState()
-and take slice assignment, and the validity callback must return a Python bool (a numpy.bool_
-makes solve() raise std::bad_cast), hence the bool(...) around every check handed to it.
 """
 
 from __future__ import annotations
@@ -22,10 +18,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from ompl import base as ob
-from ompl import geometric as og
-from ompl import util as ou
-
 from common.robot.collision import Box, PointIndex, SphereModel
 from common.robot.ik import solve_ik
 from common.robot.kinematics import PandaKinematics
@@ -36,9 +28,6 @@ __all__ = ["PathResult", "CartesianPath", "StateChecker", "interpolate", "straig
 
 IsFree = Callable[[np.ndarray], bool]
 DEFAULT_STEP = 0.02  # rad: largest joint change between two checked states
-
-ou.setLogLevel(ou.LOG_WARN)  # OMPL's Info lines on every solve would flood the service logs
-
 
 @dataclass(frozen=True, eq=False)
 class PathResult:
@@ -117,6 +106,14 @@ def densify(path: np.ndarray, step: float) -> np.ndarray:
     return np.concatenate(parts + [P[-1:]])
 
 
+def _batch_check(is_free: IsFree) -> Callable[[np.ndarray], np.ndarray]:
+    """States (N, 7) -> (N,) free: through the checker's `batch` when it has one, else one by one."""
+    batch = getattr(is_free, "batch", None)
+    if batch is not None:
+        return lambda Q: np.asarray(batch(Q), dtype=bool)
+    return lambda Q: np.array([bool(is_free(q)) for q in Q], dtype=bool)
+
+
 def _all_free(states: np.ndarray, is_free: IsFree) -> bool:
     batch = getattr(is_free, "batch", None)
     if batch is not None:
@@ -159,8 +156,7 @@ def via_point_path(q0: np.ndarray, q1: np.ndarray, waypoints: np.ndarray, is_fre
     W = np.asarray(waypoints, dtype=np.float64).reshape(-1, 7)
     if not len(W):
         return None
-    batch = getattr(is_free, "batch", None)
-    check = batch if batch is not None else (lambda Q: np.array([bool(is_free(q)) for q in Q]))
+    check = _batch_check(is_free)
     length = np.linalg.norm(W - q0, axis=1) + np.linalg.norm(q1 - W, axis=1)
     W = W[np.argsort(length, kind="stable")]
     # one fraction grid for all waypoints, fine enough for the longest segment
@@ -215,17 +211,68 @@ def shortcut(path: np.ndarray, is_free: IsFree, step: float = DEFAULT_STEP,
     return path[kept]
 
 
-def rrt_connect(q0: np.ndarray, q1: np.ndarray, is_free: IsFree, time_limit: float = 0.1,
-                limits: JointLimits = PANDA, step: float = DEFAULT_STEP,
-                simplify: bool = True) -> PathResult:
-    """Plan q0 -> q1 with OMPL's RRT-Connect within `time_limit` seconds, shortcutting included.
+def _free_prefix(states: np.ndarray, check: Callable[[np.ndarray], np.ndarray], chunk: int = 32) -> int:
+    """How many of ``states`` (in order) are free before the first blocked one; checked in
+    chunks, so a segment blocked near its start costs one small batch."""
+    n = 0
+    while n < len(states):
+        ok = check(states[n:n + chunk])
+        if not ok.all():
+            return n + int(np.argmin(ok))
+        n += len(ok)
+    return n
 
-    The returned path is re-checked at `step` before it is reported as a success; that check
-    comes on top of the time limit (a few ms with the sphere model).
+
+class _Tree:
+    """An RRT's nodes (joint configurations) and each one's parent index (-1 at the root)."""
+
+    def __init__(self, root: np.ndarray, capacity: int = 1024):
+        self.q = np.empty((capacity, 7))
+        self.parent = np.empty(capacity, dtype=np.int64)
+        self.q[0], self.parent[0], self.n = root, -1, 1
+
+    def nearest(self, q: np.ndarray) -> int:
+        return int(np.argmin(((self.q[:self.n] - q) ** 2).sum(axis=1)))
+
+    def add(self, q: np.ndarray, parent: int) -> int:
+        if self.n == len(self.q):
+            self.q = np.concatenate([self.q, np.empty_like(self.q)])
+            self.parent = np.concatenate([self.parent, np.empty_like(self.parent)])
+        self.q[self.n], self.parent[self.n] = q, parent
+        self.n += 1
+        return self.n - 1
+
+    def branch(self, i: int) -> np.ndarray:
+        """Configurations from node i back to the root."""
+        out = []
+        while i >= 0:
+            out.append(self.q[i])
+            i = int(self.parent[i])
+        return np.array(out)
+
+
+def rrt_connect(q0: np.ndarray, q1: np.ndarray, is_free: IsFree, time_limit: float = 0.1,
+                limits: JointLimits = PANDA, step: float = DEFAULT_STEP, simplify: bool = True,
+                max_extend: float = 1.0, rng: np.random.Generator | None = None) -> PathResult:
+    """Plan q0 -> q1 with RRT-Connect (Kuffner and LaValle, 2000) within `time_limit` seconds,
+    shortcutting included.
+
+    Two trees, one from each end, take turns: one extends toward a uniform sample of the joint
+    box by at most `max_extend` (L2, rad), keeping the free part of that motion, and the other
+    then tries to reach the new node in a straight line, keeping the free part as its own new
+    node (RRT-Connect's greedy CONNECT, in one step); when it gets there the two branches are the
+    path. Every motion is checked at `step` resolution, its states in batches through the
+    checker's `batch` when it has one: a sphere-model state costs ~0.5 ms alone and ~0.03 ms in
+    a batch of 200, which is why this replaced OMPL's RRT-Connect, whose callback takes one state
+    at a time (on a recorded scene needing a path round the hand, OMPL found none in the
+    planner's 50 ms, this one finds one; bench/README.md). The returned path is re-checked at
+    `step` before it is reported as a success; that check comes on top of the time limit.
     """
     start_time = time.perf_counter()
     deadline = start_time + time_limit
     q0, q1 = np.asarray(q0, dtype=np.float64), np.asarray(q1, dtype=np.float64)
+    rng = rng if rng is not None else np.random.default_rng()
+    check = _batch_check(is_free)
 
     def result(success: bool, path: np.ndarray, status: str) -> PathResult:
         return PathResult(success, path, time.perf_counter() - start_time, status)
@@ -235,28 +282,38 @@ def rrt_connect(q0: np.ndarray, q1: np.ndarray, is_free: IsFree, time_limit: flo
         return result(False, empty, "invalid start")
     if not (limits.within(q1) and is_free(q1)):
         return result(False, empty, "invalid goal")
-    space = ob.RealVectorStateSpace(7)
-    bounds = ob.RealVectorBounds(7)
-    for i in range(7):
-        bounds.setLow(i, float(limits.q_min[i]))
-        bounds.setHigh(i, float(limits.q_max[i]))
-    space.setBounds(bounds)
-    setup = og.SimpleSetup(space)
-    # OMPL hands the checker a state it can index; it must get a Python bool back.
-    setup.setStateValidityChecker(lambda s: bool(is_free(np.array([s[i] for i in range(7)]))))
-    info = setup.getSpaceInformation()
-    # Motions are checked every `step` of L2 joint distance (so no joint moves more than that).
-    info.setStateValidityCheckingResolution(step / space.getMaximumExtent())
-    start, goal = space.allocState(), space.allocState()
-    start[0:7] = q0.tolist()
-    goal[0:7] = q1.tolist()
-    setup.setStartAndGoalStates(start, goal)
-    setup.setPlanner(og.RRTConnect(info))
-    status = setup.solve(max(deadline - time.perf_counter(), 1e-4))
-    if not (bool(status) and setup.haveExactSolutionPath()):
-        return result(False, empty, "timeout" if time.perf_counter() >= deadline else status.asString())
-    states = setup.getSolutionPath().getStates()
-    path = np.array([[s[i] for i in range(7)] for s in states])
+    lo, hi = np.asarray(limits.q_min, dtype=np.float64), np.asarray(limits.q_max, dtype=np.float64)
+
+    def reach(tree: _Tree, target: np.ndarray, limit: float | None) -> tuple[int, bool]:
+        """Move from the tree's nearest node toward target (at most `limit` rad; None: all the
+        way); add the last free state as a node. (node index or -1, reached target)."""
+        i = tree.nearest(target)
+        q = tree.q[i]
+        d = target - q
+        dist = float(np.linalg.norm(d))
+        goal = target if limit is None or dist <= limit else q + d * (limit / dist)
+        states = interpolate(q, goal, step)[1:]
+        free = _free_prefix(states, check)
+        if free == 0:
+            return -1, False
+        return tree.add(states[free - 1], i), free == len(states) and goal is target
+
+    a, b = _Tree(q0), _Tree(q1)
+    a_is_start = True
+    path = None
+    while time.perf_counter() < deadline:
+        new, _ = reach(a, lo + rng.random(7) * (hi - lo), max_extend)
+        if new >= 0:
+            met, reached = reach(b, a.q[new], None)
+            if reached:
+                half_a, half_b = a.branch(new)[::-1], b.branch(met)[1:]  # a's root .. new, then b back to its root
+                path = np.concatenate([half_a, half_b])
+                if not a_is_start:
+                    path = path[::-1]
+                break
+        a, b, a_is_start = b, a, not a_is_start
+    if path is None:
+        return result(False, empty, "timeout")
     path[0], path[-1] = q0, q1
     if simplify:
         path = shortcut(path, is_free, step, deadline)

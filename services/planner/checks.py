@@ -152,13 +152,13 @@ _GRIPPER_SAMPLES = _gripper_samples()
 class _Validity:
     """A state checker for common.robot.paths: one q -> bool, and ``batch`` for a segment.
 
-    ``deadline`` (time.perf_counter() seconds) bounds the one-state calls, which only OMPL
-    makes: past it every state reads as blocked. OMPL looks at its time limit only between
-    iterations, and one RRT-Connect extension checks a whole motion state by state (~4 ms a
-    state in Python), so a 50 ms limit overran to 0.5-1.5 s on real scenes and stalled the
-    planner loop past control's 200 ms command watchdog. Refusing states can only make the
-    planner fail (no path), never accept a colliding one; ``batch`` (the straight line and the
-    re-check of a found path) stays exact.
+    ``deadline`` (time.perf_counter() seconds) bounds the one-state calls: past it every state
+    reads as blocked. It was there for OMPL's RRT-Connect (used until 21 Dec), which checked
+    states one at a time and looked at its clock only between iterations, so a 50 ms limit
+    overran to 0.5-1.5 s on real scenes and stalled the planner loop past control's 200 ms
+    command watchdog. `paths.rrt_connect` checks batches and watches its own clock between
+    motions; its one-state calls are the start and goal tests. Refusing states can only make the
+    planner fail (no path), never accept a colliding one; ``batch`` stays exact.
     """
 
     def __init__(self, checker: RobotChecker, clearance: float, deadline: float | None = None):
@@ -316,7 +316,7 @@ class RobotChecker:
             return ok
         pts = self.spheres.points_batch(Q)
         if len(self.hand):
-            ok &= self.spheres.signed_distance_batch(Q, self.index, pts=pts) >= clearance
+            ok &= self.spheres.clear_batch(Q, self.index, clearance, pts=pts)
         if self.table is not None and ok.any():
             ok &= self.spheres.table_distance_batch(Q, self.table, pts=pts) >= self.p.table_clearance_m
         if ok.any():
@@ -632,10 +632,21 @@ class RobotChecker:
         deferred: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
 
         def finish(fallback: Feasible | None) -> CheckReport:
-            """The tick's answer: the first deferred candidate whose RRT succeeds (each is cheaper
-            than the fallback, found after them in cost order), else the fallback (a
-            straight-line candidate, or None)."""
+            """The tick's answer: the fallback (the first candidate in cost order with a straight
+            joint path), else the first deferred candidate whose RRT succeeds, else None.
+
+            A straight-line candidate wins over a cheaper one that needs an RRT: an RRT path is a
+            random detour, shortcut but often 2-3 rad round the hand, ending in a configuration
+            the straight line could not reach (seen: joint 7 at its limit), and the grasp line
+            and RMPflow go on from there. While the RRT was OMPL's, it seldom succeeded in its
+            50 ms, so "the cheaper candidate first" rarely fired; with batched checks it
+            succeeds on most calls, and a systematic run (seed 0, 21 Dec) with that rule had 5
+            successes in its first 13 episodes, four drops and a hand contact among the rest
+            (the code before it, the same evening: 11 of 15). The RRT stays for ticks with no
+            straight-line candidate at all (bench/planner.py's feasible_found: 0.97 -> 1.0)."""
             self._trim_seeds()
+            if fallback is not None:
+                return CheckReport(fallback, n_ik_ok, checked, rejected)
             for i, q_s, line, pushed in deferred:
                 if time.perf_counter() > t_end:  # no RRT starts past the tick's budget
                     reject("time_budget")
@@ -723,8 +734,9 @@ class RobotChecker:
                     reject("hand_between_fingers")
                     continue
                 # the joint path: the straight line now; a candidate that needs an RRT waits for
-                # the end of the tick (`finish`), so that a costlier candidate with a straight line
-                # is found first and an RRT that fails or overruns does not leave the tick empty
+                # the end of the tick (`finish`), which runs it only if no costlier candidate has
+                # a straight line, so an RRT neither replaces a straight path nor, failing or
+                # overrunning, leaves the tick empty
                 path, kind = self.straight_path(q_s, slack[i]), "straight"
                 if path is None and vias_left > 0 and time.perf_counter() <= t_end:
                     vias_left -= 1

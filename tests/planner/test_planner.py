@@ -212,9 +212,9 @@ def test_a_failed_rrt_is_not_rerun_on_the_next_ticks(shared_checker, monkeypatch
     assert per_tick == [1] + [0] * chk.p.rrt_backoff_ticks + [1]
 
 
-def test_a_straight_line_candidate_behind_a_failing_rrt_is_chosen(shared_checker, monkeypatch):
-    """The cheapest candidate needs an RRT, which fails: the next one, with a straight line, wins
-    in the same tick (before, the failed RRT spent the tick and nothing was chosen)."""
+def test_a_straight_line_candidate_wins_over_a_cheaper_one_that_needs_an_rrt(shared_checker, monkeypatch):
+    """The cheapest candidate needs an RRT: the next one, with a straight line, wins in the same
+    tick, and the RRT is not run (it runs only when no candidate has a straight line)."""
     chk = shared_checker
     c = make_candidates(scene.grasp_poses()[:2], [0.9, 0.9], np.array([1, 2]), PlannerConfig().weights())
     chk.forget()
@@ -231,17 +231,17 @@ def test_a_straight_line_candidate_behind_a_failing_rrt_is_chosen(shared_checker
 
     monkeypatch.setattr(chk, "straight_path", straight)
     monkeypatch.setattr(chk, "via_path", lambda q_goal, slack=0.0: None)
-    monkeypatch.setattr(chk, "rrt_path", lambda q_goal, slack=0.0: rrts.append(q_goal))
+    monkeypatch.setattr(chk, "rrt_path", lambda q_goal, slack=0.0: rrts.append(q_goal) or np.stack([chk.q, q_goal]))
     rep = chk.check(c, order)
-    assert len(rrts) == 1 and np.allclose(chk.kin.fk(rrts[0], "hand"), first, atol=2e-3)
     assert rep.feasible is not None and rep.feasible.index != 0 and rep.feasible.path_kind == "straight"
-    assert rep.rejected.get("path_blocked") == 1
-    # and when the RRT succeeds, the cheaper candidate wins
+    assert not rrts
+    # with no straight-line candidate at all, the cheapest candidate's RRT path is the answer
     chk.forget()
     chk.update(np.asarray(chk.kin.limits.q_home, float), np.zeros((0, 3)))
-    monkeypatch.setattr(chk, "rrt_path", lambda q_goal, slack=0.0: np.stack([chk.q, q_goal]))
+    monkeypatch.setattr(chk, "straight_path", lambda q_goal, slack=0.0: None)
     rep = chk.check(c, order)
     assert rep.feasible is not None and rep.feasible.index == 0 and rep.feasible.path_kind == "rrt"
+    assert len(rrts) == 1 and np.allclose(chk.kin.fk(rrts[0], "hand"), first, atol=2e-3)
 
 
 def test_push_stops_short_of_a_hand_behind_the_object(shared_checker):

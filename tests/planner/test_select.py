@@ -174,5 +174,5 @@ def test_rrt_validity_refuses_states_past_its_deadline():
     v = _Validity(chk, 0.05)
     assert v(q) and bool(v.batch(q[None])[0])
     v.deadline = time.perf_counter() - 1.0
-    # the one-state calls (OMPL's) fail past the deadline; the exact batch check does not change
+    # the one-state calls fail past the deadline; the exact batch check does not change
     assert not v(q) and bool(v.batch(q[None])[0])

@@ -80,6 +80,19 @@ def test_signed_distance_against_brute_force(model):
     assert model.signed_distance(Q[0], np.zeros((0, 3))) == np.inf
 
 
+def test_clear_batch_agrees_with_the_distances(model):
+    rng = np.random.default_rng(3)
+    Q = model.kin.random_configurations(40, rng)
+    pts = rng.uniform([-0.8, -0.8, 0.0], [0.8, 0.8, 1.2], (300, 3))
+    index = PointIndex(pts)
+    d = model.signed_distance_batch(Q, index)
+    for clearance in (0.0, 0.03, 0.1, float(np.median(d))):
+        np.testing.assert_array_equal(model.clear_batch(Q, index, clearance), d >= clearance)
+    per_q = rng.uniform(0.0, 0.1, len(Q))
+    np.testing.assert_array_equal(model.clear_batch(Q, index, per_q), d >= per_q)
+    assert model.clear_batch(Q, np.zeros((0, 3)), 0.05).all()
+
+
 def test_per_sphere_distance(model):
     centers, radii = model.spheres(Q_HOME)
     point = centers[10] + np.array([0.0, 0.0, radii[10] + 0.05])  # 5 cm above sphere 10
