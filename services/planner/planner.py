@@ -186,9 +186,13 @@ class Planner:
         T_hand = None if q is None else self.kin.fk(q, "hand")
         busy = self.task.mem.grasp_active or (state is not None and state.grasped)
 
-        # grasp selection: only on fresh inputs, and not while a grasp is being executed
+        # grasp selection: only on fresh inputs, and not while a grasp is being executed. An
+        # empty grasp set goes through it too: the chosen grasp stays a candidate while it is
+        # missing (`_smoothed_set`) and a failed tick holds the choice (`_hold_choice`), as for a
+        # set that left the choice out (seen: on the mayo bottle held flat the refined set was
+        # empty one frame in three, and each empty set dropped the approach to tracking)
         sel: Selection | None = None
-        if fresh["robot"] and vision_fresh and hand_visible and not busy and len(grasps.poses):
+        if fresh["robot"] and vision_fresh and hand_visible and not busy:
             self.checker.update(q, check_points(clouds, cfg, arm))
             poses, scores, ids = self._smoothed_set(now_ns, grasps, clouds)
             keep = ~self._near_failed(now_ns, poses, np.asarray(clouds.palm.position, dtype=np.float64))
@@ -353,9 +357,9 @@ class Planner:
           often to gate this).
         """
         w, cfg = self.weights, self.config
-        poses = np.array(grasps.poses, dtype=np.float64)
-        raw = np.asarray(grasps.scores, dtype=np.float64)
-        ids = np.asarray(grasps.ids, dtype=np.int64)
+        poses = np.array(grasps.poses, dtype=np.float64).reshape(-1, 4, 4)
+        raw = np.asarray(grasps.scores, dtype=np.float64).reshape(-1)
+        ids = np.asarray(grasps.ids, dtype=np.int64).reshape(-1)
         scores = raw.copy()
         palm = np.asarray(clouds.palm.position, dtype=np.float64)
         tracks = {}

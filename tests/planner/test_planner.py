@@ -274,6 +274,21 @@ def test_push_stops_short_of_a_hand_behind_the_object(shared_checker):
     assert chk.grasp_line(c.standoff[0], c.grasp[0], c.pushed[0], q_s[0]) is None
 
 
+def test_an_empty_grasp_set_keeps_the_approach(planner):
+    out, t = run(planner, 13)  # the hand still for 0.5 s: approach
+    chosen = out.selection.grasp_id
+    assert out.decision.action == "approach"
+    empty = m.GraspSet(header=m.Header(stamp_ns=t), poses=np.zeros((0, 4, 4)), scores=np.zeros(0, np.float32),
+                       ids=np.zeros(0, np.int64), widths=np.zeros(0, np.float32))
+    out = planner.tick(t, empty, scene.clouds(t), scene.robot_state(t, planner.q_home, planner.kin))
+    assert out.selection is not None and out.selection.grasp_id == chosen  # the missing choice, kept
+    assert out.decision.action == "approach"
+    # with nothing ever chosen, an empty set is no grasp
+    planner.reset()
+    out = planner.tick(t, empty, scene.clouds(t), scene.robot_state(t, planner.q_home, planner.kin))
+    assert out.selection is not None and not out.selection.found
+
+
 def test_the_chosen_grasp_survives_a_gap_in_the_grasp_set(planner):
     out, t = run(planner, 3)
     chosen = out.selection.grasp_id
