@@ -265,8 +265,9 @@ def rrt_connect(q0: np.ndarray, q1: np.ndarray, is_free: IsFree, time_limit: flo
     checker's `batch` when it has one: a sphere-model state costs ~0.5 ms alone and ~0.03 ms in
     a batch of 200, which is why this replaced OMPL's RRT-Connect, whose callback takes one state
     at a time (on a recorded scene needing a path round the hand, OMPL found none in the
-    planner's 50 ms, this one finds one; bench/README.md). The returned path is re-checked at
-    `step` before it is reported as a success; that check comes on top of the time limit.
+    planner's 50 ms, this one does in about 60% of tries; bench/README.md). The returned path is
+    re-checked at `step` before it is reported as a success; that check comes on top of the
+    time limit.
     """
     start_time = time.perf_counter()
     deadline = start_time + time_limit
