@@ -139,30 +139,38 @@ def flying_pixels(depth_m: np.ndarray, jump_m: float, rel: float) -> np.ndarray:
     p = np.pad(d, 1, mode="edge")  # the image border is not a missing neighbour
     thr = np.maximum(np.float32(jump_m), np.float32(rel) * d)
 
-    def nb(dy: int, dx: int) -> np.ndarray:
-        return p[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
-
     def differs(n: np.ndarray) -> np.ndarray:
         return (n <= 0.0) | (np.abs(n - d) > thr)
 
     out = np.zeros((h, w), dtype=bool)
-    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        out |= differs(nb(dy, dx)) & differs(nb(-dy, -dx))
+    for dy, dx in _LINES:
+        out |= differs(_shifted(p, 1, dy, dx, (h, w))) & differs(_shifted(p, 1, -dy, -dx, (h, w)))
     return out & (d > 0.0)
+
+
+# the four lines through a pixel (row, column, both diagonals), as one step along each
+_LINES = ((0, 1), (1, 0), (1, 1), (1, -1))
+
+
+def _shifted(padded: np.ndarray, pad: int, dy: int, dx: int, shape: tuple[int, int]) -> np.ndarray:
+    """The image (``shape``) seen ``dy`` rows and ``dx`` columns away, from its copy padded by
+    ``pad`` cells (|dy|, |dx| <= pad)."""
+    h, w = shape
+    return padded[pad + dy:pad + dy + h, pad + dx:pad + dx + w]
 
 
 def _between_readings(valid: np.ndarray, reach: int) -> np.ndarray:
     """(h, w) True where a valid reading lies within ``reach`` cells on both sides of the pixel
     along one of the four lines through it (the row, the column or a diagonal)."""
-    h, w = valid.shape
+    shape = valid.shape
     pad = np.pad(valid, reach)
-    out = np.zeros((h, w), dtype=bool)
-    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        fwd = np.zeros((h, w), dtype=bool)
-        back = np.zeros((h, w), dtype=bool)
+    out = np.zeros(shape, dtype=bool)
+    for dy, dx in _LINES:
+        fwd = np.zeros(shape, dtype=bool)
+        back = np.zeros(shape, dtype=bool)
         for k in range(1, reach + 1):
-            fwd |= pad[reach + k * dy:reach + k * dy + h, reach + k * dx:reach + k * dx + w]
-            back |= pad[reach - k * dy:reach - k * dy + h, reach - k * dx:reach - k * dx + w]
+            fwd |= _shifted(pad, reach, k * dy, k * dx, shape)
+            back |= _shifted(pad, reach, -k * dy, -k * dx, shape)
         out |= fwd & back
     return out
 
@@ -200,7 +208,8 @@ def fill_holes(depth_m: np.ndarray, missing: np.ndarray, window: int, min_valid:
     # the held-out set (services/perception/README.md, "Hole filling"). The reach is the whole
     # window, not half: a dark mug keeps scattered readings a few cells apart (half the window
     # kept a quarter of its points, the window three quarters).
-    fill &= _between_readings(valid > 0.0, int(window))
+    if fill.any():
+        fill &= _between_readings(valid > 0.0, int(window))
     d[fill] = mean[fill]
     return d
 
