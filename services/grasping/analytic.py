@@ -21,6 +21,10 @@ Method (numpy + scipy's KD-tree; no training):
   explain the cloud): closing along a box axis that fits the opening, from the faces around
   it; the box's unseen faces replace the mirrored back, and pinches off the box's axes
   (wedges across an edge) score less;
+- one flat face with the giver's palm far behind it (`solid_behind_face`: a container held lid
+  to the camera) is the front of a solid: its back is the face moved back toward the palm, in
+  place of the mirrored guess or the sheet's nothing, and pinches along its depth are centred
+  on the whole slab;
 - on any other object, a pinch that a turn of 25 degrees about the approach would make narrower
   across the pads (it spans a corner or a diagonal: `turn_gain`) scores less;
 - for each antipodal or tangent contact, grasp frames with y = a (Franka's closing axis) and
@@ -86,6 +90,20 @@ class AnalyticParams:
     # its deepest point would invent a slab that blocks every grasp of its edge.
     sheet_thickness: float = 0.008
     sheet_ratio: float = 0.12
+    # A flat seen surface (`solid_flat_share` of its points within `solid_flat_tol` of one plane)
+    # with the giver's palm centre more than `solid_palm_depth` behind that plane is the front
+    # face of a solid, not a sheet: a hand pinching a sheet has its palm within 2-5 cm of it (a
+    # newspaper, a plate, a spoon: 1.3-3.5 cm; a 2.8 cm book: 2.2-5.6), one holding a box
+    # face-on from behind has it at the box's depth plus the palm's half thickness (the plastic
+    # container, lid to the camera: 6-10 cm). As a sheet, the container was pinched at its edge,
+    # the far pad closed on the tub's back and the container shot out at the release. The back
+    # is then the seen face moved back to `solid_palm_skin` in front of the palm centre. (The
+    # share, not the RMS thickness: the seen half of a 3 cm bottle is 9 mm thick RMS, but only
+    # a third of it lies within 5 mm of a plane.)
+    solid_flat_share: float = 0.85
+    solid_flat_tol: float = 0.005
+    solid_palm_depth: float = 0.055
+    solid_palm_skin: float = 0.015
     # The extent of the object along a closing axis that points away from the camera is half a
     # guess (the mirrored back): that much more room (m, times |closing axis . view direction|)
     # is required between the object and the open fingers. Closing axes across the view are
@@ -155,6 +173,9 @@ class Frame:
     # (C, 3) seen object points near the crop sphere's surface: the object may go on past them
     cut: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     box: Box | None = None   # the seen surface is a box (`fit_box`): its unseen faces are in points
+    # the seen surface is one flat face with the palm far behind it (`solid_behind_face`): the
+    # back in points is that face moved back toward the palm
+    slab: bool = False
 
 
 def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -237,6 +258,28 @@ def is_sheet(points: np.ndarray, params: AnalyticParams) -> bool:
     return bool(sv[2] < params.sheet_thickness and sv[2] < params.sheet_ratio * sv[1])
 
 
+def solid_behind_face(points: np.ndarray, palm_T: np.ndarray | None, viewpoint: np.ndarray,
+                      params: AnalyticParams) -> tuple[np.ndarray, float] | None:
+    """(n, depth) when the seen surface is one flat face (`solid_flat_share`) and the giver's palm
+    lies more than `solid_palm_depth` behind its plane: the face is the front of a solid whose
+    back lies `depth` behind the points along -n (n: the face's unit normal, toward the camera).
+    None when it is not flat, the palm is near (a sheet), or no palm is tracked."""
+    if palm_T is None or len(points) < 10:
+        return None
+    c = points.mean(axis=0)
+    n = np.linalg.svd(points - c, full_matrices=False)[2][2]
+    if n @ (np.asarray(viewpoint, float) - c) < 0:
+        n = -n
+    d = (points - c) @ n
+    plane = float(np.median(d))
+    if np.mean(np.abs(d - plane) < params.solid_flat_tol) < params.solid_flat_share:
+        return None
+    behind = plane - float((np.asarray(palm_T, float)[:3, 3] - c) @ n)
+    if behind <= params.solid_palm_depth:
+        return None
+    return n, behind - params.solid_palm_skin
+
+
 def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np.ndarray | None,
                   params: AnalyticParams, rng: np.random.Generator, crop_radius_m: float | None = None) -> Frame:
     obj = np.asarray(object_points, np.float64).reshape(-1, 3)
@@ -248,7 +291,7 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         normals = estimate_normals(pts, params.normal_k)
         observed = np.ones(len(pts), bool)
         sheet = is_sheet(pts, params)
-        box = None
+        box, slab = None, False
     else:
         eye = np.asarray(params.viewpoint, float)
         # the visible surface faces the camera: that orients the normals of a partial cloud
@@ -258,12 +301,21 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         flip = np.einsum("ni,ni->n", normals, eye - pts) < 0
         normals[flip] *= -1
         observed = np.ones(len(pts), bool)
-        sheet = is_sheet(pts, params)
+        solid = solid_behind_face(pts, palm_T, eye, params)
+        sheet = solid is None and is_sheet(pts, params)
+        slab = False
         box = fit_box(pts, normals, params) if params.box_fit and not sheet else None
         if box is not None:
             normals = snap_normals(box, pts, normals, params)
         if params.complete_back and not sheet:
-            back, back_n = box_back(box, eye, len(pts)) if box is not None else complete_back(pts, normals, eye)
+            if box is not None:  # two or three faces seen: the box's own unseen faces
+                back, back_n = box_back(box, eye, len(pts))
+            elif solid is not None:  # one face, the palm far behind: a slab as deep as the hand says
+                n, depth = solid
+                back, back_n = pts - depth * n, np.broadcast_to(-n, pts.shape).copy()
+                slab = True
+            else:
+                back, back_n = complete_back(pts, normals, eye)
             pts, normals = np.concatenate([pts, back]), np.concatenate([normals, back_n])
             observed = np.r_[observed, np.zeros(len(back), bool)]
     c = pts[observed].mean(axis=0) if len(pts) else np.zeros(3)
@@ -272,7 +324,7 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         r = np.linalg.norm(obj - np.asarray(palm_T, float)[:3, 3], axis=1)
         cut = obj[r >= crop_radius_m - params.crop_band]
     return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), raw, observed, sheet,
-                 cut, box)
+                 cut, box, slab)
 
 
 # --- candidates --------------------------------------------------------------------------------
@@ -511,6 +563,10 @@ def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geome
     xc = np.bincount(g_in, weights=pts[ins, 0], minlength=G) / cnt
     zc = np.bincount(g_in, weights=pts[ins, 2], minlength=G) / cnt
     yc = np.where(has, 0.5 * (np.where(has, ymin, 0.0) + np.where(has, ymax, 0.0)), 0.0)
+    if frame.slab:
+        # a slab's pinch along its depth has the seen face at one pad only: centre it on the
+        # whole slab, whose back the palm vouches for (a mirrored guess does not)
+        yc = np.where(has & np.isfinite(w_lo), 0.5 * (w_lo + w_hi), yc)
     width = np.where(has & np.isfinite(w_lo), w_hi - w_lo, 0.0)
     ny = np.abs(np.einsum("si,si->s", frame.normals[ni[ins]], poses[g_in, :3, 1]))
     lo = ly[ins] < ymin[g_in] + 0.004

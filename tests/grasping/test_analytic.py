@@ -189,6 +189,44 @@ def test_a_sheet_is_not_given_a_mirrored_back_and_is_pinched_at_its_edge(rng):
     assert len(p) > 0 and np.all(s > 0)
 
 
+def test_a_flat_face_with_the_palm_far_behind_it_is_a_solid_not_a_sheet(rng):
+    # a 17 x 12 cm face (the plastic container's lid turned to the camera): as a sheet it is
+    # pinched at its edge with the far pad inside the container; the giver's palm 7 cm behind
+    # the face says the object goes back that far
+    pts, normal = _sheet(rng, half=(0.085, 0.06))
+    params = analytic.AnalyticParams()
+    assert analytic.is_sheet(pts.astype(float), params)
+
+    def palm(behind: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = pts.mean(axis=0) - behind * normal
+        return T
+
+    thin = analytic.prepare_frame(pts, np.zeros((0, 3)), palm(0.025), params, rng)
+    assert thin.sheet and thin.observed.all()
+    thick = analytic.prepare_frame(pts, np.zeros((0, 3)), palm(0.07), params, rng)
+    assert not thick.sheet
+    back = thick.points[~thick.observed]
+    depth = (back - pts.mean(axis=0)) @ normal
+    assert len(back) and np.allclose(depth, -(0.07 - params.solid_palm_skin), atol=0.004)
+    assert np.all(thick.normals[~thick.observed] @ normal < -0.99)
+    # no grasp closes on the face's thickness any more: a pinch along the face's normal spans
+    # the slab's depth
+    p, s, w = analytic.sample(thick, 50, rng, params)
+    across = np.abs(p[:, :3, 1] @ normal) > 0.8
+    assert across.any() and np.all(w[across] > 0.04)
+    assert s[across].max() > 0.2  # centred on the slab, not on the seen face at one pad
+    p, s, w = analytic.sample(thin, 50, rng, params)
+    across = np.abs(p[:, :3, 1] @ normal) > 0.8
+    assert across.any() and np.all(w[across] < 0.02)
+    # the seen half of a 3 cm bottle with the palm as far behind is curved, not a face
+    obj = cylinder_cloud(OBJ, 0.03, 0.16, 900, VIEW, rng).astype(float)
+    view = np.asarray(VIEW, float) / np.linalg.norm(VIEW)
+    T = np.eye(4)
+    T[:3, 3] = OBJ + 0.08 * view
+    assert analytic.solid_behind_face(obj, T, OBJ - 0.5 * view, params) is None
+
+
 def _turned_box(rng, half=(0.095, 0.0325, 0.135), yaw_deg=40.0, noise=0.0015):
     """A cereal box (19 x 6.5 x 27 cm) turned about z so that the default camera sees two of
     its faces across a corner, with depth noise; and its rotation."""
