@@ -23,8 +23,7 @@ Method (numpy + scipy's KD-tree; no training):
   (wedges across an edge) score less;
 - one flat face with the giver's palm far behind it (`solid_behind_face`: a container held lid
   to the camera) is the front of a solid: its back is the face moved back toward the palm, in
-  place of the mirrored guess or the sheet's nothing, and pinches along its depth are centred
-  on the whole slab;
+  place of the mirrored guess or the sheet's nothing;
 - on any other object, a pinch that a turn of 25 degrees about the approach would make narrower
   across the pads (it spans a corner or a diagonal: `turn_gain`) scores less;
 - for each antipodal or tangent contact, grasp frames with y = a (Franka's closing axis) and
@@ -32,8 +31,9 @@ Method (numpy + scipy's KD-tree; no training):
   approach: from the robot's side and not from behind the human hand;
 - a grasp is rejected when the open gripper (fingers at the maximum opening, the palm) or the
   approach corridor behind it meets object points, or comes within `hand_margin` of a hand
-  point; it is scored in (0, 1] from antipodality of the contacts, the number of points in the
-  closing region, centring of those points between and along the pads, the width fitting the
+  point; it is scored in (0, 1] from antipodality of the contacts, the number of seen points in
+  the closing region, centring of those points between and along the pads (of the whole extent
+  between them where the back is a fitted box's or the palm's slab), the width fitting the
   opening, and the approach preference.
 The gripper's shape (closing region, finger and palm volumes, opening) comes from
 `common/robot/gripper.py`; this module only decides where to put it.
@@ -173,9 +173,9 @@ class Frame:
     # (C, 3) seen object points near the crop sphere's surface: the object may go on past them
     cut: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     box: Box | None = None   # the seen surface is a box (`fit_box`): its unseen faces are in points
-    # the seen surface is one flat face with the palm far behind it (`solid_behind_face`): the
-    # back in points is that face moved back toward the palm
-    slab: bool = False
+    # the unseen back in points is a fitted box's faces or the face moved back to the palm
+    # (`solid_behind_face`), not the mirrored guess of `complete_back`
+    back_measured: bool = False
 
 
 def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -291,7 +291,7 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         normals = estimate_normals(pts, params.normal_k)
         observed = np.ones(len(pts), bool)
         sheet = is_sheet(pts, params)
-        box, slab = None, False
+        box, back_measured = None, False
     else:
         eye = np.asarray(params.viewpoint, float)
         # the visible surface faces the camera: that orients the normals of a partial cloud
@@ -303,17 +303,17 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         observed = np.ones(len(pts), bool)
         solid = solid_behind_face(pts, palm_T, eye, params)
         sheet = solid is None and is_sheet(pts, params)
-        slab = False
+        back_measured = False
         box = fit_box(pts, normals, params) if params.box_fit and not sheet else None
         if box is not None:
             normals = snap_normals(box, pts, normals, params)
         if params.complete_back and not sheet:
+            back_measured = box is not None or solid is not None
             if box is not None:  # two or three faces seen: the box's own unseen faces
                 back, back_n = box_back(box, eye, len(pts))
             elif solid is not None:  # one face, the palm far behind: a slab as deep as the hand says
                 n, depth = solid
                 back, back_n = pts - depth * n, np.broadcast_to(-n, pts.shape).copy()
-                slab = True
             else:
                 back, back_n = complete_back(pts, normals, eye)
             pts, normals = np.concatenate([pts, back]), np.concatenate([normals, back_n])
@@ -324,7 +324,7 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         r = np.linalg.norm(obj - np.asarray(palm_T, float)[:3, 3], axis=1)
         cut = obj[r >= crop_radius_m - params.crop_band]
     return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), raw, observed, sheet,
-                 cut, box, slab)
+                 cut, box, back_measured)
 
 
 # --- candidates --------------------------------------------------------------------------------
@@ -563,10 +563,14 @@ def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geome
     xc = np.bincount(g_in, weights=pts[ins, 0], minlength=G) / cnt
     zc = np.bincount(g_in, weights=pts[ins, 2], minlength=G) / cnt
     yc = np.where(has, 0.5 * (np.where(has, ymin, 0.0) + np.where(has, ymax, 0.0)), 0.0)
-    if frame.slab:
-        # a slab's pinch along its depth has the seen face at one pad only: centre it on the
-        # whole slab, whose back the palm vouches for (a mirrored guess does not)
-        yc = np.where(has & np.isfinite(w_lo), 0.5 * (w_lo + w_hi), yc)
+    if frame.back_measured:
+        # centred on the whole extent between the pads, the box's or slab's back included:
+        # closing along an axis that points away from the camera, the seen face lies at one pad
+        # only (3-3.5 cm off centre across a 6.5 cm cereal box), and the seen points alone
+        # scored such pinches about 0 (the cereal box held flat was handed over on one scored
+        # 0.000). A mirrored back is a guess: there the seen points decide.
+        span = has & np.isfinite(w_lo) & np.isfinite(w_hi)
+        yc = np.where(span, 0.5 * (np.where(span, w_lo, 0.0) + np.where(span, w_hi, 0.0)), yc)
     width = np.where(has & np.isfinite(w_lo), w_hi - w_lo, 0.0)
     ny = np.abs(np.einsum("si,si->s", frame.normals[ni[ins]], poses[g_in, :3, 1]))
     lo = ly[ins] < ymin[g_in] + 0.004

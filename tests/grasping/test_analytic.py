@@ -279,6 +279,34 @@ def test_a_box_is_pinched_across_its_thin_side_and_a_wedge_scores_less(rng):
     assert f[0] == pytest.approx(1.0, abs=0.02) and f[1] == pytest.approx(params.box_wedge_floor)
 
 
+def test_a_box_pinch_across_its_depth_is_centred_on_the_whole_box(rng):
+    # the box's thin axis points mostly away from the camera here: the seen face lies at one
+    # pad, the fitted box's back face at the other; a pinch centred on the box scores well,
+    # one centred on the seen face (as if the box were thin) does not
+    pts, R, c, half = _turned_box(rng, yaw_deg=-40.0)
+    params = analytic.AnalyticParams()
+    frame = analytic.prepare_frame(pts, np.zeros((0, 3)), None, params, rng)
+    assert frame.box is not None and frame.back_measured
+    view = (c - np.asarray(params.viewpoint)) / np.linalg.norm(c - np.asarray(params.viewpoint))
+    thin = R[:, 1] * np.sign(R[:, 1] @ view)
+    assert thin @ view > 0.5
+    z = np.cross(thin, [0.0, 0.0, 1.0])
+    z /= np.linalg.norm(z)
+    z *= np.sign(z @ (c - np.asarray(analytic.AnalyticParams().robot_origin)))
+
+    def pinch(centre):
+        T = np.eye(4)
+        T[:3, 1], T[:3, 2] = thin, z
+        T[:3, 0] = np.cross(thin, z)
+        T[:3, 3] = centre - params.contact_depth * z
+        return T
+
+    edge = c - z * (half[0] - 0.02)  # 2 cm inside the box's near end, from outside it
+    s, w = analytic.score(frame, np.stack([pinch(edge), pinch(edge - thin * half[1])]), params)
+    assert s[0] > 0.1 and w[0] == pytest.approx(2 * half[1], abs=0.008)
+    assert s[1] < 0.2 * s[0]
+
+
 def test_grasps_reaching_where_the_crop_cut_the_object_are_blocked(rng):
     """A 40 cm bar held in the middle and cropped 19 cm about the palm: its cropped ends are cuts,
     so a grasp approaching along the bar from an end would drive the palm into the unseen rest;
