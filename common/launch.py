@@ -328,17 +328,20 @@ class Stack:
         self._lock = threading.Lock()
         names = list(self.PIPELINE)
         refuse_running(bus, [*names, "sim", "recorder"])
-        if record is not None:
-            keys = ["--keys", *record_keys] if record_keys else []
-            self.sup.add("recorder", [sys.executable, "-m", "common.cli", "record", "-o", str(record), *keys],
-                         restart=False)
-            names.append("recorder")
-        for n in self.PIPELINE:
-            self.sup.add(n, service_command(n, True, self.extra.get(n)))
-        missing = self.sup.wait_healthy(names, timeout=120)
-        if missing:
+        try:  # whatever stops the start-up (unhealthy services, Ctrl-C, SIGTERM) stops what started
+            if record is not None:
+                keys = ["--keys", *record_keys] if record_keys else []
+                self.sup.add("recorder", [sys.executable, "-m", "common.cli", "record", "-o", str(record), *keys],
+                             restart=False)
+                names.append("recorder")
+            for n in self.PIPELINE:
+                self.sup.add(n, service_command(n, True, self.extra.get(n)))
+            missing = self.sup.wait_healthy(names, timeout=120)
+            if missing:
+                raise RuntimeError(f"services not healthy: {missing}; logs in {run_dir / 'logs'}")
+        except BaseException:
             self.sup.close()
-            raise RuntimeError(f"services not healthy: {missing}; logs in {run_dir / 'logs'}")
+            raise
 
     # Latency tracing through source stamps (zenoh threads: just bookkeeping).
     def _on_frame(self, sample) -> None:
