@@ -35,11 +35,11 @@ In cost order, the first candidate that passes every check is chosen:
      at most ``max_via_per_tick`` candidates a tick, 0 by default, see its config entry);
      RRT-Connect (`common.robot.paths`) only when both are blocked. The RRT waits for the end
      of the tick: the checks go on down the cost order for a candidate with a straight line,
-     then the RRT runs for the cheaper candidates whose line was blocked (at most
-     ``max_rrt_per_tick``, each within ``rrt_time_s``) and the first that gets a path wins;
-     else the straight-line one does. So an RRT that fails, or a budget spent on one, no
-     longer leaves a tick with a feasible grasp empty (bench: feasible_found). A candidate
-     whose RRT failed gets only the straight line for ``rrt_backoff_ticks`` ticks.
+     which wins if there is one (see `finish`); only in a tick with none does the RRT run,
+     for the cheapest candidates whose line was blocked (at most ``max_rrt_per_tick``, each
+     within ``rrt_time_s``; the first even when the tick's budget is spent, its one chance of
+     an answer), and the first that gets a path wins. A candidate whose RRT failed gets only
+     the straight line for ``rrt_backoff_ticks`` ticks.
   4. A collision-free Cartesian line from the standoff to the grasp, walked at ``line_step_m``
      spacing, keeping the smaller ``line_clearance_m`` (1.5 cm) from the hand; then the push
      beyond the grasp, as far as ``push_m`` while it keeps that clearance (ours: a full 5 cm
@@ -76,7 +76,7 @@ class CheckParams:
     paper_ik_time_s: float = 0.005
     path_clearance_m: float = 0.03
     path_step_rad: float = 0.04
-    rrt_time_s: float = 0.05
+    rrt_time_s: float = 0.1
     max_rrt_per_tick: int = 1
     via_waypoints: int = 64
     max_via_per_tick: int = 0
@@ -647,8 +647,12 @@ class RobotChecker:
             self._trim_seeds()
             if fallback is not None:
                 return CheckReport(fallback, n_ik_ok, checked, rejected)
-            for i, q_s, line, pushed in deferred:
-                if time.perf_counter() > t_end:  # no RRT starts past the tick's budget
+            for k, (i, q_s, line, pushed) in enumerate(deferred):
+                # past the tick's budget only the cheapest deferred candidate gets its RRT: with
+                # no straight-line candidate it is the tick's one chance of an answer (seen: the
+                # bench scene whose only feasible grasp, the 84th in cost order, needs an RRT and
+                # was reached after the budget), and one RRT more is rrt_time_s at most
+                if k and time.perf_counter() > t_end:
                     reject("time_budget")
                     break
                 path = self.rrt_path(q_s, slack[i])
@@ -742,8 +746,9 @@ class RobotChecker:
                     vias_left -= 1
                     path, kind = self.via_path(q_s, slack[i]), "via"
                 if path is None:
+                    # past the budget only a first one (`finish` runs its RRT regardless)
                     if (len(deferred) < p.max_rrt_per_tick and keys[i] not in self._rrt_backoff
-                            and time.perf_counter() <= t_end):
+                            and (not deferred or time.perf_counter() <= t_end)):
                         deferred.append((i, q_s, line, pushed))
                     else:
                         reject("path_blocked")

@@ -46,7 +46,7 @@ class ChecksConfig(_Section):
     paper_ik_time_s: float = Field(0.005, gt=0, description="time limit of one IK in paper mode (Trac-IK's default 5 ms)")
     path_clearance_m: float = Field(0.03, ge=0, description="arm-to-hand clearance on the joint path to the standoff (ours: the path only has to be collision-free with a margin; control's collision policy keeps its own distance on the way)")
     path_step_rad: float = Field(0.04, gt=0, description="joint step of the straight-line path check")
-    rrt_time_s: float = Field(0.05, gt=0, description="RRT-Connect time limit when the straight line is blocked")
+    rrt_time_s: float = Field(0.1, gt=0, description="RRT-Connect time limit in a tick where no candidate has a straight joint path (ours: on the bench scene that needs one our RRT finds its path in about 60% of tries in 50 ms, 80% in 100 ms)")
     max_rrt_per_tick: int = Field(1, ge=0, description="RRT-Connect calls allowed per tick (each at the end of the tick, for the cheapest candidates whose straight line and detour were blocked)")
     via_waypoints: int = Field(64, ge=0, description="random waypoints (and home) tried for a two-segment detour when the straight line is blocked, all in one batched check (ours; 0 = straight line or RRT only)")
     max_via_per_tick: int = Field(0, ge=0, description="candidates per tick that get the detour search (0 = off, the default: on the sim scenes 4 takes feasible_found from 0.97 to 1.0, but in the evaluation a detour took the arm through a 2-rad sweep toward a far standoff while the giver's hand turned, and it touched the sleeve; on until the giver's body is in the path checks at your own risk)")
@@ -62,7 +62,7 @@ class ChecksConfig(_Section):
     use_table: bool = Field(True, description="reject configurations whose spheres come near the table")
     table: tuple[float, float, float, float, float] = Field((-0.30, 1.00, -0.70, 0.70, 0.0), description="table top x_min, x_max, y_min, y_max, z in base (the sim's cell)")
     table_clearance_m: float = Field(0.02, ge=0, description="arm-to-table clearance")
-    tick_budget_s: float = Field(0.04, gt=0, description="candidate checks per tick stop after this (at least one is checked; no RRT starts past it): the loop keeps its 15 Hz")
+    tick_budget_s: float = Field(0.04, gt=0, description="candidate checks per tick stop after this (at least one is checked; past it only the cheapest candidate waiting for an RRT gets one, at most rrt_time_s): the loop keeps its 15 Hz but in ticks where no candidate has a straight path")
     precheck_margin_m: float = Field(0.003, ge=0, description="the checks that need no IK (the gripper's spheres at the standoff and along the grasp line, from the poses alone) reject only what misses its clearance by more than this (ours: covers the IK and line-walk tolerances; the exact checks decide the rest)")
     ik_first_iters: int = Field(8, ge=1, description="IK iterations every batched target gets first; the unconverged get the rest of ik_iters only when the checks reach one of them (ours: converging standoffs need at most 7 on the sim scenes)")
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -242,6 +244,23 @@ def test_a_straight_line_candidate_wins_over_a_cheaper_one_that_needs_an_rrt(sha
     rep = chk.check(c, order)
     assert rep.feasible is not None and rep.feasible.index == 0 and rep.feasible.path_kind == "rrt"
     assert len(rrts) == 1 and np.allclose(chk.kin.fk(rrts[0], "hand"), first, atol=2e-3)
+
+
+def test_the_cheapest_rrt_runs_even_when_the_ticks_budget_is_spent(shared_checker, monkeypatch):
+    """No candidate has a straight line and the checks used up the tick's budget: the cheapest
+    deferred candidate still gets its RRT (the tick's one chance of an answer), no other does."""
+    chk = shared_checker
+    c = make_candidates(scene.grasp_poses()[:2], [0.9, 0.9], np.array([1, 2]), PlannerConfig().weights())
+    chk.forget()
+    chk.update(np.asarray(chk.kin.limits.q_home, float), np.zeros((0, 3)))
+    monkeypatch.setattr(chk, "p", replace(chk.p, tick_budget_s=1e-9, max_rrt_per_tick=2))
+    monkeypatch.setattr(chk, "straight_path", lambda q_goal, slack=0.0: None)
+    monkeypatch.setattr(chk, "via_path", lambda q_goal, slack=0.0: None)
+    rrts = []
+    monkeypatch.setattr(chk, "rrt_path", lambda q_goal, slack=0.0: rrts.append(q_goal))  # every RRT fails
+    rep = chk.check(c, np.arange(len(c)))
+    assert rep.feasible is None and len(rrts) == 1
+    assert rep.rejected.get("path_blocked") == 1 and rep.rejected.get("time_budget") == 1
 
 
 def test_push_stops_short_of_a_hand_behind_the_object(shared_checker):
