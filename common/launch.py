@@ -96,11 +96,17 @@ class Managed:
     exit_codes: list[int] = field(default_factory=list)
 
     def start(self, env: dict) -> None:
+        global _spawning
         log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(self.cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                     start_new_session=True)
-        log.close()
+        _spawning = True  # a signal now would leave the child running untracked (exit_on_signals)
+        try:
+            self.proc = subprocess.Popen(self.cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                         start_new_session=True)
+        finally:
+            _spawning = False
+            log.close()
         self.started_at = time.monotonic()
+        _raise_pending()
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
@@ -114,6 +120,43 @@ class Managed:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
+
+
+# A signal that unwinds (`exit_on_signals`) must not land inside subprocess.Popen: the child
+# would be started and never recorded, so no close() would stop it (seen: a SIGTERM during
+# start-up left the control service running); nor inside Supervisor.close, which would leave
+# the rest running. While a child is being started or the services stopped, it is held.
+_spawning = False
+_pending: int | None = None
+
+
+def _unwind(signum: int, _frame) -> None:
+    global _pending
+    if _spawning:
+        _pending = signum
+        return
+    _raise_for(signum)
+
+
+def _raise_for(signum: int) -> None:
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise SystemExit(128 + signum)
+
+
+def _raise_pending() -> None:
+    global _pending
+    if _pending is not None:
+        signum, _pending = _pending, None
+        _raise_for(signum)
+
+
+def exit_on_signals() -> None:
+    """SIGTERM (systemd, `timeout`, `kill`) and SIGINT unwind the main thread as SystemExit and
+    KeyboardInterrupt, so `finally: stack.close()` stops the services, which run in sessions of
+    their own and get neither signal; never while a service is being started."""
+    signal.signal(signal.SIGTERM, _unwind)
+    signal.signal(signal.SIGINT, _unwind)
 
 
 class Supervisor:
@@ -199,8 +242,15 @@ class Supervisor:
             return "  ".join(parts)
 
     def close(self) -> None:
-        for p in reversed(list(self.procs.values())):
-            p.stop()
+        global _spawning
+        held, _spawning = _spawning, True
+        try:
+            for p in reversed(list(self.procs.values())):
+                p.stop()
+        finally:
+            _spawning = held
+        if not held:
+            _raise_pending()
 
 
 def refuse_running(bus: Bus, names: list[str], settle_s: float = 1.5) -> None:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 from collections import defaultdict
@@ -185,10 +184,6 @@ def outcome_line(ep: dict) -> str:
     return f"failed ({flags}), {tries}"
 
 
-def _exit_on_signal(signum: int, _frame) -> None:
-    raise SystemExit(128 + signum)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="handover eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -212,12 +207,12 @@ def main(argv: list[str] | None = None) -> int:
     if not scenarios:
         print(f"handover eval: no scenarios in suite {args.suite!r}", file=sys.stderr)
         return 2
-    from common.launch import DEFAULT_RTF
+    from common.launch import DEFAULT_RTF, exit_on_signals
 
     # SIGTERM (systemd, `timeout`, `kill`) unwinds like Ctrl-C, through run_suite's stack.close():
-    # the services run in sessions of their own, and Python's default exit on SIGTERM left every
-    # one of them running (and the next evaluation refused to start beside them)
-    signal.signal(signal.SIGTERM, _exit_on_signal)
+    # Python's default exit on SIGTERM left every service running (and the next evaluation
+    # refused to start beside them)
+    exit_on_signals()
     run_dir = Path(args.runs) / time.strftime("eval-%Y%m%d-%H%M%S")
     sim = {"sim": ["--rtf", str(args.rtf or DEFAULT_RTF)]}
     ours = run_suite(scenarios, args.trials, sim, "ours", args.timeout, run_dir, args.zenoh_config, args.cell,
