@@ -96,14 +96,14 @@ class Managed:
     exit_codes: list[int] = field(default_factory=list)
 
     def start(self, env: dict) -> None:
-        global _spawning
+        global _hold_signals
         log = open(self.log_path, "ab")
-        _spawning = True  # a signal now would leave the child running untracked (exit_on_signals)
+        _hold_signals = True  # a signal now would leave the child running untracked (exit_on_signals)
         try:
             self.proc = subprocess.Popen(self.cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
                                          start_new_session=True)
         finally:
-            _spawning = False
+            _hold_signals = False
             log.close()
         self.started_at = time.monotonic()
         _raise_pending()
@@ -126,13 +126,13 @@ class Managed:
 # would be started and never recorded, so no close() would stop it (seen: a SIGTERM during
 # start-up left the control service running); nor inside Supervisor.close, which would leave
 # the rest running. While a child is being started or the services stopped, it is held.
-_spawning = False
+_hold_signals = False
 _pending: int | None = None
 
 
 def _unwind(signum: int, _frame) -> None:
     global _pending
-    if _spawning:
+    if _hold_signals:
         _pending = signum
         return
     _raise_for(signum)
@@ -242,13 +242,13 @@ class Supervisor:
             return "  ".join(parts)
 
     def close(self) -> None:
-        global _spawning
-        held, _spawning = _spawning, True
+        global _hold_signals
+        held, _hold_signals = _hold_signals, True
         try:
             for p in reversed(list(self.procs.values())):
                 p.stop()
         finally:
-            _spawning = held
+            _hold_signals = held
         if not held:
             _raise_pending()
 
