@@ -7,6 +7,7 @@ running, and the next evaluation on the cell refused to start beside them.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -53,7 +54,5 @@ def test_sigterm_stops_every_service_of_an_evaluation(zenoh_config_file, cell, t
         if proc.poll() is None:
             proc.kill()
         for pid in _cell_processes(cell):  # never leave a stray service to the next test
-            try:
+            with contextlib.suppress(OSError):  # it may have exited since
                 os.kill(pid, signal.SIGKILL)
-            except OSError:
-                pass
