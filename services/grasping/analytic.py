@@ -21,9 +21,9 @@ Method (numpy + scipy's KD-tree; no training):
   explain the cloud): closing along a box axis that fits the opening, from the faces around
   it; the box's unseen faces replace the mirrored back, and pinches off the box's axes
   (wedges across an edge) score less;
-- one flat face with the giver's palm far behind it (`solid_behind_face`: a container held lid
-  to the camera) is the front of a solid: its back is the face moved back toward the palm, in
-  place of the mirrored guess or the sheet's nothing;
+- one flat face with the giver's palm far behind it (`backs.solid_behind_face`: a container
+  held lid to the camera) is the front of a solid: its back is the face moved back toward the
+  palm (`backs.slab_back`), in place of the mirrored guess or the sheet's nothing;
 - on any other object, a pinch that a turn of 25 degrees about the approach would make narrower
   across the pads (it spans a corner or a diagonal: `turn_gain`) scores less;
 - for each antipodal or tangent contact, grasp frames with y = a (Franka's closing axis) and
@@ -47,6 +47,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from common.robot import gripper as gr
+from services.grasping.backs import complete_back, is_sheet, slab_back, solid_behind_face
 from services.grasping.boxes import Box, box_alignment, box_back, box_pinches, fit_box, snap_normals
 from services.grasping.pinch import expel_factor, group_min_max, hand_frame_points, turn_factor, turn_gain
 
@@ -235,51 +236,6 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(n, 1e-12)
 
 
-def complete_back(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray,
-                  percentile: float = 99.5) -> tuple[np.ndarray, np.ndarray]:
-    """The unseen back of the object, guessed by mirroring the visible points through the plane
-    normal to the viewing direction at the depth of the deepest visible points (the silhouette
-    of a convex object lies there). Conservative for collision checks, and it gives the
-    antipodal partners a single view never sees."""
-    v = _unit(points.mean(axis=0) - viewpoint)
-    depth = (points - viewpoint) @ v
-    plane = np.percentile(depth, percentile)
-    front = depth < plane - 0.003
-    mirrored = points[front] + (2.0 * (plane - depth[front]))[:, None] * v
-    m_normals = normals[front] - 2.0 * (normals[front] @ v)[:, None] * v
-    return mirrored, m_normals
-
-
-def is_sheet(points: np.ndarray, params: AnalyticParams) -> bool:
-    """True when the points lie on a thin, wide surface (see AnalyticParams.sheet_thickness)."""
-    if len(points) < 10:
-        return False
-    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False) / np.sqrt(len(points))
-    return bool(sv[2] < params.sheet_thickness and sv[2] < params.sheet_ratio * sv[1])
-
-
-def solid_behind_face(points: np.ndarray, palm_T: np.ndarray | None, viewpoint: np.ndarray,
-                      params: AnalyticParams) -> tuple[np.ndarray, float] | None:
-    """(n, depth) when the seen surface is one flat face (`solid_flat_share`) and the giver's palm
-    lies more than `solid_palm_depth` behind its plane: the face is the front of a solid whose
-    back lies `depth` behind the points along -n (n: the face's unit normal, toward the camera).
-    None when it is not flat, the palm is near (a sheet), or no palm is tracked."""
-    if palm_T is None or len(points) < 10:
-        return None
-    c = points.mean(axis=0)
-    n = np.linalg.svd(points - c, full_matrices=False)[2][2]
-    if n @ (np.asarray(viewpoint, float) - c) < 0:
-        n = -n
-    d = (points - c) @ n
-    plane = float(np.median(d))
-    if np.mean(np.abs(d - plane) < params.solid_flat_tol) < params.solid_flat_share:
-        return None
-    behind = plane - float((np.asarray(palm_T, float)[:3, 3] - c) @ n)
-    if behind <= params.solid_palm_depth:
-        return None
-    return n, behind - params.solid_palm_skin
-
-
 def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np.ndarray | None,
                   params: AnalyticParams, rng: np.random.Generator, crop_radius_m: float | None = None) -> Frame:
     obj = np.asarray(object_points, np.float64).reshape(-1, 3)
@@ -312,8 +268,7 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
             if box is not None:  # two or three faces seen: the box's own unseen faces
                 back, back_n = box_back(box, eye, len(pts))
             elif solid is not None:  # one face, the palm far behind: a slab as deep as the hand says
-                n, depth = solid
-                back, back_n = pts - depth * n, np.broadcast_to(-n, pts.shape).copy()
+                back, back_n = slab_back(pts, *solid)
             else:
                 back, back_n = complete_back(pts, normals, eye)
             pts, normals = np.concatenate([pts, back]), np.concatenate([normals, back_n])

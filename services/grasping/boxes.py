@@ -1,7 +1,7 @@
 """Boxes in a partial cloud: the fit, the unseen faces, the pinches across them, the wedge test.
 
 Where it sits: `analytic.prepare_frame` calls `fit_box` on each cloud's seen points; a fitted
-box replaces the mirrored back (`analytic.complete_back`) with its unseen faces (`box_back`),
+box replaces the mirrored back (`backs.complete_back`) with its unseen faces (`box_back`),
 gives the seen points their face's normal (`snap_normals`), adds candidates
 (`box_pinches`, from `analytic.candidate_poses`) and weighs every grasp's score by how well its
 closing axis lies along a box axis (`box_alignment`, in `analytic.score`). The thresholds are
@@ -55,7 +55,7 @@ def fit_box(points: np.ndarray, normals: np.ndarray, params: AnalyticParams) -> 
     """A box that explains the seen surface, or None. Seen from one camera, a box shows one to
     three faces; their normals fall into as many tight clusters at right angles. With at least
     two faces seen, the seen points span all three of the box's extents, so the whole box is
-    known, where mirroring the seen surface (`analytic.complete_back`) would double its depth along the
+    known, where mirroring the seen surface (`backs.complete_back`) would double its depth along the
     view when it is seen across a corner. Accepted when `box_near` of the points lie within
     `box_face_tol` of a face of the fitted box and `box_agree` have their normal near that
     face's."""

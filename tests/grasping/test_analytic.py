@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from common.robot import gripper as gr
-from services.grasping import analytic, boxes, pinch
+from services.grasping import analytic, backs, boxes, pinch
 from tests.grasping.clouds import blob, box_cloud, cylinder_cloud
 
 VIEW = np.array([1.0, 0.0, -0.3])  # camera beside the robot, looking at the handover zone
@@ -171,8 +171,8 @@ def _sheet(rng, n=900, half=(0.12, 0.09)):
 def test_a_sheet_is_not_given_a_mirrored_back_and_is_pinched_at_its_edge(rng):
     pts, normal = _sheet(rng)
     params = analytic.AnalyticParams()
-    assert analytic.is_sheet(pts.astype(float), params)
-    assert not analytic.is_sheet(box_cloud([0.6, 0, 0.4], [0.04, 0.06, 0.08], 300, [0.3, 0.85, -0.1], rng), params)
+    assert backs.is_sheet(pts.astype(float), params)
+    assert not backs.is_sheet(box_cloud([0.6, 0, 0.4], [0.04, 0.06, 0.08], 300, [0.3, 0.85, -0.1], rng), params)
     frame = analytic.prepare_frame(pts, np.zeros((0, 3)), None, params, rng)
     assert frame.observed.all()  # no invented back slab
     # the antipodal and tangent candidates cannot hold a 24 x 18 cm sheet; the edge pinches can
@@ -195,7 +195,7 @@ def test_a_flat_face_with_the_palm_far_behind_it_is_a_solid_not_a_sheet(rng):
     # the face says the object goes back that far
     pts, normal = _sheet(rng, half=(0.085, 0.06))
     params = analytic.AnalyticParams()
-    assert analytic.is_sheet(pts.astype(float), params)
+    assert backs.is_sheet(pts.astype(float), params)
 
     def palm(behind: float) -> np.ndarray:
         T = np.eye(4)
@@ -224,7 +224,7 @@ def test_a_flat_face_with_the_palm_far_behind_it_is_a_solid_not_a_sheet(rng):
     view = np.asarray(VIEW, float) / np.linalg.norm(VIEW)
     T = np.eye(4)
     T[:3, 3] = OBJ + 0.08 * view
-    assert analytic.solid_behind_face(obj, T, OBJ - 0.5 * view, params) is None
+    assert backs.solid_behind_face(obj, T, OBJ - 0.5 * view, params) is None
 
 
 def _turned_box(rng, half=(0.095, 0.0325, 0.135), yaw_deg=40.0, noise=0.0015):
@@ -255,7 +255,7 @@ def test_a_box_seen_across_a_corner_is_fitted_and_completed_within_itself(rng):
     # through the deepest point puts points up to a box's depth outside it)
     inside = np.abs((frame.points - c) @ R) <= half + 0.006
     assert inside.all(axis=1).mean() > 0.99
-    mirrored, _ = analytic.complete_back(frame.points[frame.observed], frame.normals[frame.observed],
+    mirrored, _ = backs.complete_back(frame.points[frame.observed], frame.normals[frame.observed],
                                          np.asarray(params.viewpoint))
     assert (np.abs((mirrored - c) @ R) <= half + 0.006).all(axis=1).mean() < 0.8
     # a cylinder is not a box

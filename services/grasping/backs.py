@@ -1,0 +1,70 @@
+"""The unseen back of a partial object cloud: what lies behind the surface the camera sees.
+
+Where it sits: `analytic.prepare_frame` completes each cloud before grasps are sampled and
+scored, choosing one of: nothing (a sheet: `is_sheet`, its back is right behind it), a slab (one
+flat face with the giver's palm far behind it: `solid_behind_face`, `slab_back`), a fitted box's
+unseen faces (`boxes.box_back`), or else the mirror of the seen surface (`complete_back`).
+Mirrored and slab points block the gripper and widen a pinch; what the fingers hold must have
+been seen (`analytic._geometry`).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from services.grasping.analytic import AnalyticParams
+
+
+def complete_back(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray,
+                  percentile: float = 99.5) -> tuple[np.ndarray, np.ndarray]:
+    """The unseen back of the object, guessed by mirroring the visible points through the plane
+    normal to the viewing direction at the depth of the deepest visible points (the silhouette
+    of a convex object lies there). Conservative for collision checks, and it gives the
+    antipodal partners a single view never sees."""
+    v = points.mean(axis=0) - viewpoint
+    v = v / max(float(np.linalg.norm(v)), 1e-12)
+    depth = (points - viewpoint) @ v
+    plane = np.percentile(depth, percentile)
+    front = depth < plane - 0.003
+    mirrored = points[front] + (2.0 * (plane - depth[front]))[:, None] * v
+    m_normals = normals[front] - 2.0 * (normals[front] @ v)[:, None] * v
+    return mirrored, m_normals
+
+
+def is_sheet(points: np.ndarray, params: AnalyticParams) -> bool:
+    """True when the points lie on a thin, wide surface (see AnalyticParams.sheet_thickness)."""
+    if len(points) < 10:
+        return False
+    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False) / np.sqrt(len(points))
+    return bool(sv[2] < params.sheet_thickness and sv[2] < params.sheet_ratio * sv[1])
+
+
+def solid_behind_face(points: np.ndarray, palm_T: np.ndarray | None, viewpoint: np.ndarray,
+                      params: AnalyticParams) -> tuple[np.ndarray, float] | None:
+    """(n, depth) when the seen surface is one flat face (`solid_flat_share`) and the giver's palm
+    lies more than `solid_palm_depth` behind its plane: the face is the front of a solid whose
+    back lies `depth` behind the points along -n (n: the face's unit normal, toward the camera).
+    None when it is not flat, the palm is near (a sheet), or no palm is tracked."""
+    if palm_T is None or len(points) < 10:
+        return None
+    c = points.mean(axis=0)
+    n = np.linalg.svd(points - c, full_matrices=False)[2][2]
+    if n @ (np.asarray(viewpoint, float) - c) < 0:
+        n = -n
+    d = (points - c) @ n
+    plane = float(np.median(d))
+    if np.mean(np.abs(d - plane) < params.solid_flat_tol) < params.solid_flat_share:
+        return None
+    behind = plane - float((np.asarray(palm_T, float)[:3, 3] - c) @ n)
+    if behind <= params.solid_palm_depth:
+        return None
+    return n, behind - params.solid_palm_skin
+
+
+def slab_back(points: np.ndarray, n: np.ndarray, depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """The back of `solid_behind_face`'s solid: the seen face moved `depth` back along -n, its
+    normals -n (the slab's points and normals, like `complete_back`'s)."""
+    return points - depth * np.asarray(n, float), np.broadcast_to(-np.asarray(n, float), points.shape).copy()
