@@ -11,6 +11,14 @@ palm-sized slab of hand points pressed against the object's far side (+x, where 
 stands), with the palm pose at its centre. The giver's fingers do not occlude the object here
 (no human model): a lighter scene than the full sim, so the numbers isolate the grasping stage.
 
+`--scene crop` (the default since 22 Dec) gives grasping what the perception service gives it:
+the palm pressed against the object's real far side (ray-cast from the giver's side), and the
+object cloud cropped to the 20 cm sphere about it, with that radius in the message, from a
+camera wide enough that only the sphere cuts the object. `--scene window` is the scene of the
+figures before: the palm 2 cm past the farthest *seen* point (inside a box seen on one face, far
+behind a tilted sheet), and the cloud cut by an 18-degree camera window, which the grasping
+stage is never told about (large objects: towel, pillow, T-shirt, newspaper).
+
 Fields (one JSON object):
 - top10_success_<method>: share of the 10 best grasps after 6 refined frames that hold the
   object in the physics test (close, lift, shake), mean over objects; analytic, graspnet (VAE
@@ -52,6 +60,9 @@ from services.grasping.pipeline import PipelineParams, check_cloud, pipeline_fro
 
 CAMERA = np.array([0.30, -0.85, 0.50])
 ZONE = np.array([0.60, 0.0, 0.40])
+GIVER = ZONE + np.array([0.90, 0.0, 0.0])  # a second view from the giver's side finds the far side
+CROP_RADIUS = 0.20  # services/perception's crop.radius_m
+SCENES = {"crop": (36.0, 320), "window": (18.0, 160)}  # camera field of view (deg) and pixels
 DEFAULT = "analytic"
 
 
@@ -64,10 +75,12 @@ def _rot(axis, ang):
 class Scene:
     """One sim object in its held pose: physics world, clouds, hand slab."""
 
-    def __init__(self, name: str, rng: np.random.Generator):
+    def __init__(self, name: str, rng: np.random.Generator, scene: str = "crop"):
         from services.sim import objects
 
         self.name = name
+        self.fov_deg, self.pixels = SCENES[scene]
+        self.crop_radius = CROP_RADIUS if scene == "crop" else None
         spec = physics.new_spec()
         self.handle = objects.add_object(spec, spec.worldbody, objects.get_object(name), name="object")
         self.model = spec.compile()
@@ -77,18 +90,24 @@ class Scene:
         R = _rot([0, 0, 1], yaw) @ _rot([1, 0, 0], tilt)
         self.pose = make_transform(R, ZONE)
         self.rng = rng
+        self.palm = None
         clean = self._cast(noise=0.0)
+        if len(clean) >= 40:
+            # a palm slab against the far side (+x) of the object, at its middle height
+            c = np.array([clean[:, 0].max() + 0.02, clean[:, 1].mean(), clean[:, 2].mean() - 0.02])
+            if self.crop_radius is not None:
+                # ... on the object's own far side, seen from the giver: the point there nearest
+                # the line through the seen middle, 2 cm out from it
+                far = self._cast(noise=0.0, eye=GIVER)
+                if len(far):
+                    k = np.argmin(np.linalg.norm(far[:, 1:] - c[1:], axis=1))
+                    c = far[k] + np.array([0.02, 0.0, 0.0])
+            g = np.stack(np.meshgrid(np.linspace(-0.01, 0.01, 3), np.linspace(-0.04, 0.04, 12),
+                                     np.linspace(-0.045, 0.045, 14), indexing="ij"), -1).reshape(-1, 3)
+            self.hand = (g + c).astype(np.float32)
+            self.palm = make_transform(np.eye(3), c)
+            clean = self._crop(clean)
         self.ok = len(clean) >= 40
-        if not self.ok:
-            return
-        # a palm slab against the far side (+x) of the object, at its middle height
-        far = clean[clean[:, 0] > np.percentile(clean[:, 0], 90)] if len(clean) > 10 else clean
-        c = np.array([clean[:, 0].max() + 0.02, clean[:, 1].mean(), clean[:, 2].mean() - 0.02])
-        g = np.stack(np.meshgrid(np.linspace(-0.01, 0.01, 3), np.linspace(-0.04, 0.04, 12),
-                                 np.linspace(-0.045, 0.045, 14), indexing="ij"), -1).reshape(-1, 3)
-        self.hand = (g + c).astype(np.float32)
-        self.palm = make_transform(np.eye(3), c)
-        del far
 
     def _place(self) -> None:
         """Object at its held pose, the test hand out of sight (physics tests move both)."""
@@ -99,23 +118,34 @@ class Scene:
         d.qpos[self.phys.hand_qpos:self.phys.hand_qpos + 3] = [10.0, 10.0, 10.0]
         mujoco.mj_forward(m, d)
 
-    def _cast(self, noise: float) -> np.ndarray:
+    def _cast(self, noise: float, eye: np.ndarray = CAMERA) -> np.ndarray:
         self._place()
-        eye = CAMERA + (self.rng.normal(0, 0.002, 3) if noise else 0.0)
-        pts = physics.object_cloud(self.model, self.phys.d, self.phys.obj_geoms, eye, ZONE, 160, 160, fov_deg=18.0)
+        eye = eye + (self.rng.normal(0, 0.002, 3) if noise else 0.0)
+        pts = physics.object_cloud(self.model, self.phys.d, self.phys.obj_geoms, eye, ZONE, self.pixels,
+                                   self.pixels, fov_deg=self.fov_deg)
         if noise and len(pts):
             ray = pts - eye
             ray /= np.linalg.norm(ray, axis=1, keepdims=True)
             pts = pts + ray * self.rng.normal(0, noise, (len(pts), 1))
         return pts.astype(np.float32)
 
+    def _crop(self, pts: np.ndarray) -> np.ndarray:
+        """What perception publishes: the points within the crop sphere about the palm."""
+        if self.crop_radius is None or self.palm is None:
+            return pts
+        return pts[np.linalg.norm(pts - self.palm[:3, 3], axis=1) < self.crop_radius]
+
     def cloud(self) -> np.ndarray:
         """A fresh noisy view; re-cast (rarely needed) until the service would accept it."""
         for _ in range(5):
-            pts = self._cast(noise=0.002)
+            pts = self._crop(self._cast(noise=0.002))
             if check_cloud(pts, self.hand, PipelineParams()) is None:
                 return pts
-        return self._cast(noise=0.0)
+        return self._crop(self._cast(noise=0.0))
+
+    def process(self, pl, cloud: np.ndarray):
+        """One frame through the pipeline, as the service calls it (crop radius included)."""
+        return pl.process(cloud, self.hand, self.palm, self.crop_radius)
 
     def success(self, grasps: np.ndarray) -> np.ndarray:
         return self.phys.test_many(grasps, object_pose=self.pose)
@@ -136,7 +166,7 @@ def run_method(scenes: list[Scene], method: str, frames: int = 6) -> dict:
         for f in range(frames):
             cloud = sc.cloud()
             t0 = time.perf_counter()
-            res = pl.process(cloud, sc.hand, sc.palm)
+            res = sc.process(pl, cloud)
             if f:
                 steps.append(time.perf_counter() - t0)
             top = res.state.poses[:100]
@@ -156,7 +186,7 @@ def jitter(scenes: list[Scene], method: str, resample: bool, frames: int = 12) -
             pl.params = type(pl.params)(**{**pl.params.__dict__, "resample_every_frame": True})
         prev = None
         for _ in range(frames):
-            st = pl.process(sc.cloud(), sc.hand, sc.palm).state
+            st = sc.process(pl, sc.cloud()).state
             if not len(st):
                 prev = None
                 continue
@@ -177,7 +207,7 @@ def rate(scene: Scene, method: str, steps: int, device: str = "cpu") -> tuple[fl
     pl = pipeline_from_config(_cfg(method, device=device, n_grasps=200))
     pl.params = replace(pl.params, refine=replace(pl.params.refine, n_grasps=200, resample_below=200))
     for _ in range(8):  # top the set up to 200 (a sampling call may return fewer)
-        if len(pl.process(scene.cloud(), scene.hand, scene.palm).state) >= 200:
+        if len(scene.process(pl, scene.cloud()).state) >= 200:
             break
     pl.params = replace(pl.params, refine=replace(pl.params.refine, resample_below=0, min_score=0.0))
     n = len(pl.state)
@@ -197,7 +227,7 @@ def rate(scene: Scene, method: str, steps: int, device: str = "cpu") -> tuple[fl
     for _ in range(steps):
         c = scene.cloud()
         t0 = time.perf_counter()
-        pl.process(c, scene.hand, scene.palm)
+        scene.process(pl, c)
         times.append(time.perf_counter() - t0)
     return 1.0 / float(np.median(times)), len(pl.state)
 
@@ -228,7 +258,7 @@ def bus_latency(scene: Scene, n: int = 40) -> tuple[float, float]:
                 stamp = time.time_ns()
                 msg = m.HandObjectClouds(header=m.Header(stamp_ns=stamp, source_stamp_ns=stamp),
                                          hand_points=scene.hand, object_points=scene.cloud(),
-                                         palm=matrix_to_pose(scene.palm))
+                                         palm=matrix_to_pose(scene.palm), crop_radius_m=scene.crop_radius)
                 t0 = time.perf_counter()
                 pub.put(msg)
                 while True:
@@ -250,6 +280,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-bus", action="store_true", help="skip the p50_ms measurement through a process")
     ap.add_argument("--no-graspnet", action="store_true", help="analytic only")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scene", choices=sorted(SCENES), default="crop",
+                    help="crop: the service's input (20 cm crop about a palm on the far side); window: the scene before 22 Dec")
     ap.add_argument("--rates-only", action="store_true", help="only hz_200* and p50_ms (first object)")
     args = ap.parse_args(argv)
     import torch
@@ -262,10 +294,10 @@ def main(argv=None) -> int:
     names = list(PAPER_OBJECTS[: args.objects])
     if args.rates_only:
         names = ["mayo_bottle"]
-    scenes = [Scene(n, rng) for n in names]
+    scenes = [Scene(n, rng, args.scene) for n in names]
     skipped = [s.name for s in scenes if not s.ok]
     scenes = [s for s in scenes if s.ok]
-    out: dict = {"objects": len(scenes), "skipped_objects": skipped, "default": DEFAULT}
+    out: dict = {"scene": args.scene, "objects": len(scenes), "skipped_objects": skipped, "default": DEFAULT}
     have_gn = graspnet.DEFAULT_CHECKPOINT.is_file() and not args.no_graspnet
     methods = ["analytic"] + (["graspnet", "graspnet_analytic"] if have_gn else [])
     by = {}
