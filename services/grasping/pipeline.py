@@ -88,7 +88,7 @@ class PipelineParams:
 
 @dataclass(frozen=True)
 class FrameResult:
-    state: GraspState          # the whole kept set, best first
+    state: GraspState          # the kept set clear of the hand on this cloud, best first: what is published
     refine: RefineResult | None
     carried: bool              # the set was moved with the palm this frame
 
@@ -195,7 +195,9 @@ class GraspPipeline:
                           self.frames_since_resample)
         self.frames_since_resample = 0 if res.resampled else self.frames_since_resample + 1
         self.state, self.next_id = self._keep_incumbent(self._smooth(res.state)), res.next_id
-        return FrameResult(self.state, res, carried)
+        # the kept set may hold grasps that touched this cloud's hand (`hand_frames_to_drop`):
+        # they stay in self.state, refined, but are not part of the result
+        return FrameResult(self.state.hand_free(), res, carried)
 
 
 def pipeline_from_config(cfg) -> GraspPipeline:
@@ -206,7 +208,8 @@ def pipeline_from_config(cfg) -> GraspPipeline:
         refine=RefineParams(n_grasps=cfg.n_grasps, perturb_m=cfg.perturb_m, min_score=cfg.min_score,
                             resample_below=cfg.resample_below, resample_min=cfg.resample_min,
                             resample_every=cfg.resample_every, acceptance_power=cfg.acceptance_power,
-                            low_frames_to_drop=cfg.low_frames_to_drop),
+                            low_frames_to_drop=cfg.low_frames_to_drop,
+                            hand_frames_to_drop=cfg.hand_frames_to_drop),
         keep_best_margin=cfg.keep_best_margin,
         analytic=a_params,
         follow_palm=cfg.follow_palm,

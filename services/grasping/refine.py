@@ -9,12 +9,16 @@ One step, for every grasp g of the last set:
   1. g' = g + dT, dT uniform in [-perturb_m, perturb_m]^3 (base frame), rotation unchanged;
   2. f(g) and f(g') on the NEW cloud; keep g' with probability min(f(g') / f(g), 1)
      (f(g) floored at `eps`, as the original 6-DOF GraspNet code does), else keep g; an
-     `acceptance_power` above 1 tempers the ratio (see RefineParams);
-  3. drop grasps that collide with the hand cloud (paper), at once, and grasps whose score stayed
-     below `min_score` for `low_frames_to_drop` consecutive clouds (they no longer grasp
-     anything: the object moved away from them). One low frame is usually a noise point in the
-     gripper or a hole in the cloud: dropping the best grasp on it was the main cause of the best
-     grasp jumping on a still object (bench/grasping.py jitter);
+     `acceptance_power` above 1 tempers the ratio (see RefineParams); (ours) a g' that touches
+     the hand cloud is never kept;
+  3. drop grasps that collided with the hand cloud on `hand_frames_to_drop` consecutive clouds
+     (1: at once, the paper) and grasps whose score stayed below `min_score` for
+     `low_frames_to_drop` consecutive clouds (they no longer grasp anything: the object moved
+     away from them). One low frame is usually a noise point in the gripper or a hole in the
+     cloud: dropping the best grasp on it was the main cause of the best grasp jumping on a still
+     object (bench/grasping.py jitter). Likewise one frame's hand cloud flickers at its edges
+     (segmentation): a grasp that touches it is held back from publishing on that frame
+     (`GraspState.hand_free`) but keeps its id, unless the touch lasts;
   4. when fewer than `resample_below` survive, top the set up to `n_grasps` from the sampler
      (fast hand motion), giving the new grasps fresh ids.
 Ids are stable: a grasp keeps its id through accepted perturbations for as long as it survives.
@@ -38,17 +42,27 @@ SampleFn = Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray, np
 @dataclass(frozen=True)
 class GraspState:
     """A grasp set: hand-frame poses in base, evaluator scores, opening widths, stable ids, and
-    how many consecutive clouds each grasp has scored below `min_score` (None: zero for all)."""
+    per grasp how many consecutive clouds it has scored below `min_score` and how many its
+    gripper has touched the hand cloud on (None: zero for all)."""
 
     poses: np.ndarray
     scores: np.ndarray
     widths: np.ndarray
     ids: np.ndarray
     low_frames: np.ndarray | None = None
+    hand_frames: np.ndarray | None = None
 
     @property
     def lows(self) -> np.ndarray:
         return np.zeros(len(self.ids), np.int64) if self.low_frames is None else self.low_frames
+
+    @property
+    def hands(self) -> np.ndarray:
+        return np.zeros(len(self.ids), np.int64) if self.hand_frames is None else self.hand_frames
+
+    def hand_free(self) -> "GraspState":
+        """The grasps clear of the hand on the last cloud, order kept: what may be published."""
+        return self if self.hand_frames is None else self.take(self.hand_frames == 0)
 
     @staticmethod
     def empty() -> "GraspState":
@@ -58,13 +72,14 @@ class GraspState:
         return len(self.ids)
 
     def take(self, idx: np.ndarray) -> "GraspState":
-        return GraspState(self.poses[idx], self.scores[idx], self.widths[idx], self.ids[idx], self.lows[idx])
+        return GraspState(self.poses[idx], self.scores[idx], self.widths[idx], self.ids[idx], self.lows[idx],
+                          self.hands[idx])
 
     def concat(self, other: "GraspState") -> "GraspState":
         return GraspState(
             np.concatenate([self.poses, other.poses]), np.concatenate([self.scores, other.scores]),
             np.concatenate([self.widths, other.widths]), np.concatenate([self.ids, other.ids]),
-            np.concatenate([self.lows, other.lows]),
+            np.concatenate([self.lows, other.lows]), np.concatenate([self.hands, other.hands]),
         )
 
     def sorted(self) -> "GraspState":
@@ -94,6 +109,9 @@ class RefineParams:
     acceptance_power: float = 1.0
     # consecutive clouds below min_score before a grasp is dropped (1: on the first low cloud)
     low_frames_to_drop: int = 1
+    # consecutive clouds touching the hand before a grasp is dropped (1: at once, the paper);
+    # until then it is kept, refined and not published (GraspState.hand_free)
+    hand_frames_to_drop: int = 1
 
 
 @dataclass(frozen=True)
@@ -138,29 +156,38 @@ def refine_step(
 ) -> RefineResult:
     """One Metropolis-Hastings step of the whole set on a new frame (see the module docstring)."""
     accepted = 0
+    hit = np.zeros(0, bool)
     if len(state):
         cand = perturb(state.poses, rng, params.perturb_m)
         # One evaluator call for old and new grasps: learned evaluators batch them together.
-        s, w = score(np.concatenate([state.poses, cand]))
+        both = np.concatenate([state.poses, cand])
+        s, w = score(both)
         n = len(state)
         f_old, f_new, w_old, w_new = s[:n], s[n:], w[:n], w[n:]
-        acc = mh_accept(f_old, f_new, rng.random(n), params.eps, params.acceptance_power)
+        touch = np.asarray(hand_collision(both), bool)
+        # (ours) a perturbation into the hand is refused: the grasp stays where it was, so a grasp
+        # touches the hand only when the hand came to it (held back, `hand_frames_to_drop`), and
+        # a grasp beside a still hand does not blink in and out of the published set
+        acc = mh_accept(f_old, f_new, rng.random(n), params.eps, params.acceptance_power) & ~touch[n:]
         accepted = int(acc.sum())
+        hit = touch[:n] & ~acc
         state = GraspState(
             np.where(acc[:, None, None], cand, state.poses),
             np.where(acc, f_new, f_old),
             np.where(acc, w_new, w_old),
             state.ids.copy(),
             state.lows,
+            state.hands,
         )
     dropped_hand = dropped_low = 0
     if len(state):
-        hit = np.asarray(hand_collision(state.poses), bool)
         lows = np.where(state.scores < params.min_score, state.lows + 1, 0)
-        state = replace(state, low_frames=lows)
-        low = ~hit & (lows >= max(params.low_frames_to_drop, 1))
-        dropped_hand, dropped_low = int(hit.sum()), int(low.sum())
-        state = state.take(~(hit | low))
+        hands = np.where(hit, state.hands + 1, 0)
+        state = replace(state, low_frames=lows, hand_frames=hands)
+        gone_hand = hands >= max(params.hand_frames_to_drop, 1)
+        low = ~gone_hand & (lows >= max(params.low_frames_to_drop, 1))
+        dropped_hand, dropped_low = int(gone_hand.sum()), int(low.sum())
+        state = state.take(~(gone_hand | low))
     resampled = 0
     due = frames_since_resample >= params.resample_every or len(state) < params.resample_min
     if len(state) < params.resample_below and due:

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from common.geometry import rotation_angle
-from services.grasping.analytic import AnalyticParams
+from services.grasping.analytic import AnalyticParams, hand_collision, prepare_frame
 from services.grasping.pipeline import AnalyticBackend, GraspPipeline, PipelineParams, check_cloud
+from services.grasping.refine import RefineParams
 from tests.grasping.clouds import blob, cylinder_cloud
 
 VIEW = np.array([1.0, 0.0, -0.3])
@@ -90,3 +93,24 @@ def test_best_grasp_is_steady_while_the_hand_is_still():
         prev = best
     assert np.median(steps_cm) < 1.0
     assert np.median(steps_deg) < 10.0
+
+
+def test_grasps_touching_a_flickering_hand_keep_their_ids_but_are_never_in_the_result():
+    rng = np.random.default_rng(3)
+    pl = _pipeline(refine=RefineParams(hand_frames_to_drop=3))
+    obj, hand, palm = _scene(rng)
+    first = pl.process(obj, hand, palm).state
+    assert len(first) > 20
+    # one frame's hand cloud grows a blob over the object's middle (segmentation flicker)
+    obj2, hand2, palm2 = _scene(rng)
+    blob_pts = blob(OBJ + [0.0, 0.0, 0.02], [0.02, 0.04, 0.02], 200, rng)
+    res = pl.process(obj2, np.concatenate([hand2, blob_pts]), palm2)
+    # the result holds none that touch that frame's hand ...
+    f = prepare_frame(obj2, np.concatenate([hand2, blob_pts]), palm2, A, np.random.default_rng(0))
+    assert not hand_collision(replace(f, hand=np.concatenate([hand2, blob_pts])), res.state.poses, A).any()
+    held_back = set(pl.state.ids.tolist()) - set(res.state.ids.tolist())
+    assert held_back  # ... but the kept set does
+    # the blob is gone on the next frame: those grasps come back under the same ids
+    obj3, hand3, palm3 = _scene(rng)
+    back = set(pl.process(obj3, hand3, palm3).state.ids.tolist())
+    assert len(held_back & back) >= len(held_back) // 2

@@ -180,3 +180,51 @@ def test_a_grasp_survives_one_low_frame_and_is_dropped_after_low_frames_to_drop(
     res1 = refine_step(state, score, _no_hand, _no_sample, np.random.default_rng(0),
                        RefineParams(n_grasps=4, perturb_m=0.0, resample_below=0), next_id=4)
     assert sorted(res1.state.ids.tolist()) == [0, 3]
+
+
+def test_a_grasp_touching_the_hand_is_held_back_and_dropped_after_hand_frames_to_drop():
+    state = _state(10)
+    touching = {"on": True}
+
+    def score(poses):
+        return np.full(len(poses), 0.5), np.full(len(poses), 0.03)
+
+    def hand(poses):  # the hand's edge reaches the grasps at x > 0.07 while it is "on"
+        return (poses[:, 0, 3] > 0.07) & touching["on"]
+
+    params = RefineParams(n_grasps=10, perturb_m=0.0, resample_below=0, hand_frames_to_drop=3)
+    res = refine_step(state, score, hand, _no_sample, np.random.default_rng(0), params, next_id=10)
+    # kept with their ids, but not clear of the hand: held back from publishing
+    assert len(res.state) == 10 and res.dropped_hand == 0
+    assert sorted(res.state.hand_free().ids.tolist()) == list(range(7))
+    # the hand flickers away: the same grasps, same ids, clear again
+    touching["on"] = False
+    res2 = refine_step(res.state, score, hand, _no_sample, np.random.default_rng(1), params, next_id=10)
+    assert sorted(res2.state.hand_free().ids.tolist()) == list(range(10))
+    # a touch that lasts hand_frames_to_drop clouds drops them
+    touching["on"] = True
+    st = res2.state
+    for k in range(3):
+        r = refine_step(st, score, hand, _no_sample, np.random.default_rng(2 + k), params, next_id=10)
+        st = r.state
+        assert len(st) == (10 if k < 2 else 7)
+    assert r.dropped_hand == 3 and sorted(st.ids.tolist()) == list(range(7))
+
+
+def test_a_perturbation_into_the_hand_is_refused_and_the_grasp_stays():
+    n = 200
+    state = _state(n)
+    state.poses[:, 0, 3] = 0.069  # all just clear of the hand, which starts at x = 0.07
+
+    def score(poses):  # every perturbation scores better: eq. 1 alone would take them all
+        return np.r_[np.full(n, 0.4), np.full(n, 0.8)], np.full(2 * n, 0.03)
+
+    def hand(poses):
+        return poses[:, 0, 3] > 0.07
+
+    res = refine_step(state, score, hand, _no_sample, np.random.default_rng(0),
+                      RefineParams(n_grasps=n, perturb_m=0.02, resample_below=0), next_id=n)
+    assert res.dropped_hand == 0 and len(res.state) == n  # nobody moved into the hand ...
+    assert np.all(res.state.poses[:, 0, 3] <= 0.07)
+    assert 0.3 * n < res.accepted < 0.7 * n  # ... the half that moved away from it moved
+    assert np.all(res.state.hands == 0)
