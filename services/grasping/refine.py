@@ -160,17 +160,18 @@ def refine_step(
     if len(state):
         cand = perturb(state.poses, rng, params.perturb_m)
         # One evaluator call for old and new grasps: learned evaluators batch them together.
-        both = np.concatenate([state.poses, cand])
-        s, w = score(both)
+        s, w = score(np.concatenate([state.poses, cand]))
         n = len(state)
         f_old, f_new, w_old, w_new = s[:n], s[n:], w[:n], w[n:]
-        touch = np.asarray(hand_collision(both), bool)
+        acc = mh_accept(f_old, f_new, rng.random(n), params.eps, params.acceptance_power)
         # (ours) a perturbation into the hand is refused: the grasp stays where it was, so a grasp
         # touches the hand only when the hand came to it (held back, `hand_frames_to_drop`), and
-        # a grasp beside a still hand does not blink in and out of the published set
-        acc = mh_accept(f_old, f_new, rng.random(n), params.eps, params.acceptance_power) & ~touch[n:]
+        # a grasp beside a still hand does not blink in and out of the published set. Only the
+        # perturbations eq. 1 would take are tested.
+        if acc.any():
+            acc[acc] &= ~np.asarray(hand_collision(cand[acc]), bool)
         accepted = int(acc.sum())
-        hit = touch[:n] & ~acc
+        hit = np.asarray(hand_collision(state.poses), bool) & ~acc
         state = GraspState(
             np.where(acc[:, None, None], cand, state.poses),
             np.where(acc, f_new, f_old),
