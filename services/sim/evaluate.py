@@ -32,11 +32,13 @@ HANDOVERSIM_LIMIT_S = 13.0
 # The `paper` profile: the method as published, the baseline every claim is measured against.
 # Perception and grasping take the newest input each loop, so their loop rate is their output
 # rate: 9 FPS segmentation and 5 Hz grasps as in the paper. The planner runs at 10 Hz with IK one
-# candidate at a time under a time limit (Trac-IK's way). Not reproduced: segmentation of the
-# full frame (ours always segments the crop's region of interest).
+# candidate at a time under a time limit (Trac-IK's way). The refinement drops a grasp that
+# touches the hand at once, as the paper does (ours holds it back for a few clouds); it keeps our
+# tempered acceptance and low-score dropping. Not reproduced: segmentation of the full frame
+# (ours always segments the crop's region of interest).
 PAPER_PROFILE: dict[str, list[str]] = {
     "perception": ["--set", "rate_hz=9"],
-    "grasping": ["--set", "rate_hz=5"],
+    "grasping": ["--set", "rate_hz=5", "--set", "hand_frames_to_drop=1"],
     "planner": ["--set", "rate_hz=10", "--set", "checks.ik_mode=paper"],
 }
 
