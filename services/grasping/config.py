@@ -30,15 +30,16 @@ class GraspingConfig(ServiceConfig):
     min_score: float = Field(default=0.05, ge=0, le=1,
                              description="grasps scoring below this on low_frames_to_drop consecutive clouds are dropped")
     low_frames_to_drop: int = Field(
-        default=4, ge=1,
+        default=2, ge=1,
         description="consecutive low-scoring clouds before a grasp is dropped (1: at once; one low frame is "
-                    "mostly sensor noise, and dropping the best grasp on it made the best grasp jump; 2 until "
-                    "22 Dec: on recorded handovers most grasps then lived one frame)")
+                    "mostly sensor noise, and dropping the best grasp on it made the best grasp jump; 4 keeps "
+                    "grasps alive longer on real clouds: services/grasping/README.md, \"Dropping\")")
     hand_frames_to_drop: int = Field(
-        default=3, ge=1,
+        default=1, ge=1,
         description="consecutive clouds a grasp may touch the hand before it is dropped (1: at once, the paper); "
-                    "until then it keeps its id and is refined but not published (the hand cloud's edge flickers "
-                    "from frame to frame, and dropping at once gave most grasps a life of one frame)")
+                    "above 1 it keeps its id and is refined but not published meanwhile, and no perturbation "
+                    "moves it into the hand (3 with low_frames_to_drop 4: grasps live 3x longer on recorded clouds, "
+                    "but off by default: services/grasping/README.md, \"Dropping\")")
     resample_below: int = Field(default=50, ge=0, description="resample from the sampler when fewer grasps survive")
     resample_min: int = Field(default=10, ge=0, description="fewer survivors than this: resample on this frame")
     resample_every: int = Field(default=5, ge=1, description="otherwise resample at most every this many frames")

@@ -9,8 +9,8 @@ One step, for every grasp g of the last set:
   1. g' = g + dT, dT uniform in [-perturb_m, perturb_m]^3 (base frame), rotation unchanged;
   2. f(g) and f(g') on the NEW cloud; keep g' with probability min(f(g') / f(g), 1)
      (f(g) floored at `eps`, as the original 6-DOF GraspNet code does), else keep g; an
-     `acceptance_power` above 1 tempers the ratio (see RefineParams); (ours) a g' that touches
-     the hand cloud is never kept;
+     `acceptance_power` above 1 tempers the ratio (see RefineParams); (ours) with
+     `hand_frames_to_drop` above 1, a g' that touches the hand cloud is never kept;
   3. drop grasps that collided with the hand cloud on `hand_frames_to_drop` consecutive clouds
      (1: at once, the paper) and grasps whose score stayed below `min_score` for
      `low_frames_to_drop` consecutive clouds (they no longer grasp anything: the object moved
@@ -156,7 +156,6 @@ def refine_step(
 ) -> RefineResult:
     """One Metropolis-Hastings step of the whole set on a new frame (see the module docstring)."""
     accepted = 0
-    hit = np.zeros(0, bool)
     if len(state):
         cand = perturb(state.poses, rng, params.perturb_m)
         # One evaluator call for old and new grasps: learned evaluators batch them together.
@@ -164,14 +163,13 @@ def refine_step(
         n = len(state)
         f_old, f_new, w_old, w_new = s[:n], s[n:], w[:n], w[n:]
         acc = mh_accept(f_old, f_new, rng.random(n), params.eps, params.acceptance_power)
-        # (ours) a perturbation into the hand is refused: the grasp stays where it was, so a grasp
-        # touches the hand only when the hand came to it (held back, `hand_frames_to_drop`), and
-        # a grasp beside a still hand does not blink in and out of the published set. Only the
-        # perturbations eq. 1 would take are tested.
-        if acc.any():
+        if params.hand_frames_to_drop > 1 and acc.any():
+            # (ours, with the hold-back) a perturbation into the hand is refused: the grasp stays
+            # where it was, so it touches the hand only when the hand came to it, and a grasp
+            # beside a still hand does not blink in and out of the published set. Only the
+            # perturbations eq. 1 would take are tested.
             acc[acc] &= ~np.asarray(hand_collision(cand[acc]), bool)
         accepted = int(acc.sum())
-        hit = np.asarray(hand_collision(state.poses), bool) & ~acc
         state = GraspState(
             np.where(acc[:, None, None], cand, state.poses),
             np.where(acc, f_new, f_old),
@@ -182,6 +180,7 @@ def refine_step(
         )
     dropped_hand = dropped_low = 0
     if len(state):
+        hit = np.asarray(hand_collision(state.poses), bool)
         lows = np.where(state.scores < params.min_score, state.lows + 1, 0)
         hands = np.where(hit, state.hands + 1, 0)
         state = replace(state, low_frames=lows, hand_frames=hands)

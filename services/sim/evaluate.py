@@ -33,8 +33,8 @@ HANDOVERSIM_LIMIT_S = 13.0
 # Perception and grasping take the newest input each loop, so their loop rate is their output
 # rate: 9 FPS segmentation and 5 Hz grasps as in the paper. The planner runs at 10 Hz with IK one
 # candidate at a time under a time limit (Trac-IK's way). The refinement drops a grasp that
-# touches the hand at once, as the paper does (ours holds it back for a few clouds); it keeps our
-# tempered acceptance and low-score dropping. Not reproduced: segmentation of the full frame
+# touches the hand at once, as the paper does, whatever ours is set to (`hand_frames_to_drop`
+# can hold it back); it keeps our tempered acceptance and low-score dropping. Not reproduced: segmentation of the full frame
 # (ours always segments the crop's region of interest).
 PAPER_PROFILE: dict[str, list[str]] = {
     "perception": ["--set", "rate_hz=9"],

@@ -211,7 +211,7 @@ def test_a_grasp_touching_the_hand_is_held_back_and_dropped_after_hand_frames_to
     assert r.dropped_hand == 3 and sorted(st.ids.tolist()) == list(range(7))
 
 
-def test_a_perturbation_into_the_hand_is_refused_and_the_grasp_stays():
+def test_with_the_hold_back_a_perturbation_into_the_hand_is_refused_and_the_grasp_stays():
     n = 200
     state = _state(n)
     state.poses[:, 0, 3] = 0.069  # all just clear of the hand, which starts at x = 0.07
@@ -222,9 +222,27 @@ def test_a_perturbation_into_the_hand_is_refused_and_the_grasp_stays():
     def hand(poses):
         return poses[:, 0, 3] > 0.07
 
-    res = refine_step(state, score, hand, _no_sample, np.random.default_rng(0),
-                      RefineParams(n_grasps=n, perturb_m=0.02, resample_below=0), next_id=n)
+    params = RefineParams(n_grasps=n, perturb_m=0.02, resample_below=0, hand_frames_to_drop=3)
+    res = refine_step(state, score, hand, _no_sample, np.random.default_rng(0), params, next_id=n)
     assert res.dropped_hand == 0 and len(res.state) == n  # nobody moved into the hand ...
     assert np.all(res.state.poses[:, 0, 3] <= 0.07)
     assert 0.3 * n < res.accepted < 0.7 * n  # ... the half that moved away from it moved
     assert np.all(res.state.hands == 0)
+
+
+def test_the_papers_rule_drops_a_grasp_perturbed_into_the_hand():
+    n = 200
+    state = _state(n)
+    state.poses[:, 0, 3] = 0.069
+
+    def score(poses):
+        return np.r_[np.full(n, 0.4), np.full(n, 0.8)], np.full(2 * n, 0.03)
+
+    def hand(poses):
+        return poses[:, 0, 3] > 0.07
+
+    res = refine_step(state, score, hand, _no_sample, np.random.default_rng(0),
+                      RefineParams(n_grasps=n, perturb_m=0.02, resample_below=0), next_id=n)
+    # eq. 1 takes every (better) perturbation, then the hand filter drops those in the hand
+    assert res.accepted == n and 0.3 * n < res.dropped_hand < 0.7 * n
+    assert len(res.state) == n - res.dropped_hand and np.all(res.state.poses[:, 0, 3] <= 0.07)
