@@ -57,11 +57,12 @@ from common.robot import gripper as gr  # noqa: E402
 from services.grasping import physics  # noqa: E402
 from services.grasping.config import GraspingConfig  # noqa: E402
 from services.grasping.pipeline import PipelineParams, check_cloud, pipeline_from_config  # noqa: E402
+from services.perception.config import CropConfig  # noqa: E402
 
 CAMERA = np.array([0.30, -0.85, 0.50])
 ZONE = np.array([0.60, 0.0, 0.40])
 GIVER = ZONE + np.array([0.90, 0.0, 0.0])  # a second view from the giver's side finds the far side
-CROP_RADIUS = 0.20  # services/perception's crop.radius_m
+CROP_RADIUS = CropConfig().radius_m  # the perception service's crop sphere (20 cm, the paper's)
 SCENES = {"crop": (36.0, 320), "window": (18.0, 160)}  # camera field of view (deg) and pixels
 DEFAULT = "analytic"
 
