@@ -68,13 +68,15 @@ def test_grasp_frames_follow_the_convention(bottle, rng):
     assert np.all(widths <= gr.MAX_WIDTH)
     tcp = gr.grasp_to_tcp(poses)[:, :3, 3]
     assert np.all(np.linalg.norm(tcp[:, :2] - OBJ[:2], axis=1) < 0.03 + 0.05)  # radius + reach
-    # the open gripper meets at most a few stray object points (sensor noise is tolerated)
+    # the open gripper meets no seen object point and at most a few of the guessed back's
     for k in range(len(poses)):
-        local = (frame.points[~inside[k]] - poses[k, :3, 3]) @ poses[k, :3, :3]
+        local = (frame.points - poses[k, :3, 3]) @ poses[k, :3, :3]
         in_any = np.zeros(len(local), bool)
         for box in gr.gripper_boxes():
             in_any |= np.all(np.abs(local - box.center) <= box.half_extents, axis=1)
-        assert in_any.sum() <= P.object_collision_tolerance
+        in_any &= ~inside[k]
+        assert (in_any & frame.observed).sum() <= P.object_collision_tolerance == 0
+        assert (in_any & ~frame.observed).sum() <= P.unseen_collision_tolerance
     # the closing axis of a side grasp of an upright bottle is horizontal
     assert np.median(np.abs(poses[:, 2, 1])) < 0.5
 
@@ -182,7 +184,9 @@ def test_a_sheet_is_not_given_a_mirrored_back_and_is_pinched_at_its_edge(rng):
     assert np.all(np.abs(edges[:, :3, 1] @ normal) > 0.95)
     assert np.all(np.abs(edges[:, :3, 2] @ normal) < 0.3)
     s, w = analytic.score(frame, edges, params)
-    assert (s > 0).sum() >= len(edges) // 3
+    # (the others bring the palm, 20 cm wide, within its margin of the sheet's ragged edge or a
+    # corner: no seen point may lie in the open gripper)
+    assert (s > 0).sum() >= max(3, len(edges) // 5)
     assert np.all(w[s > 0] < 0.02)  # closes on the sheet's thickness
     # and the sampler returns grasps for it
     p, s, _ = analytic.sample(frame, 50, rng, params)
@@ -417,3 +421,22 @@ def test_a_fitted_box_with_6_mm_to_spare_on_each_side_is_pinched(rng):
         p, s, _ = analytic.sample(frame, 30, np.random.default_rng(2), params)
         across = len(p) > 0 and np.mean(np.abs(p[:, :3, 1] @ thin) > 0.98) > 0.5
         assert across == holds, (margin, len(p))
+
+
+def test_one_seen_point_in_the_open_gripper_blocks_a_grasp_but_one_guessed_point_does_not(rng):
+    # a thin sparse blade seen edge-on: the points of its far edge are few, and the palm must not
+    # close on them (the grasping bench's table knife: two tolerated points were that edge)
+    obj = box_cloud(OBJ, [0.003, 0.02, 0.06], 300, VIEW, rng)
+    frame = analytic.prepare_frame(obj, np.zeros((0, 3)), None, P, rng)
+    poses = analytic.candidate_poses(frame, rng, P)
+    s, _ = analytic.score(frame, poses, P)
+    T = poses[np.argmax(s)]
+    assert s.max() > 0
+    palm_front = T[:3, 3] + T[:3, :3] @ np.array([0.0, 0.0, gr.FINGER_BASE_Z - 0.002])
+    for seen, kept in ((True, False), (False, True)):
+        extra = analytic.Frame(np.r_[frame.points, palm_front[None]], np.r_[frame.normals, [[0.0, 0.0, 1.0]]],
+                               frame.hand, frame.centroid, frame.preferred_approach, frame.raw,
+                               np.r_[frame.observed, [seen]], frame.sheet, frame.cut, frame.box,
+                               frame.back_measured)
+        s1, _ = analytic.score(extra, T[None], P)
+        assert (s1[0] > 0) == kept, (seen, s1)
