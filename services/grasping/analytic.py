@@ -30,8 +30,8 @@ Method (numpy + scipy's KD-tree; no training):
   several approach directions z around a, the first one as close as possible to the preferred
   approach: from the robot's side and not from behind the human hand;
 - a grasp is rejected when the open gripper (fingers at the maximum opening, the palm) or the
-  approach corridor behind it meets a seen object point (or more than two of the guessed back's),
-  or comes within `hand_margin` of a hand
+  approach corridor behind it meets a seen object point, or more than two object points come
+  within `object_margin` of it, or it comes within `hand_margin` of a hand
   point; it is scored in (0, 1] from antipodality of the contacts, the number of seen points in
   the closing region, centring of those points between and along the pads (of the whole extent
   between them where the back is a fitted box's or the palm's slab), the width fitting the
@@ -75,15 +75,13 @@ class AnalyticParams:
     # unseen rest (seen: the palm pushed into a book and a plate beyond the crop, the giver let go)
     crop_band: float = 0.015
     approach_corridor: float = 0.10  # the straight approach from the standoff must be free too
-    # Object points tolerated in the open gripper (and where the crop cut the object). 0: the
-    # 4 mm voxel averaging already removes the depth noise's strays, and on a sparse cloud (a
-    # table knife's blade seen edge-on: 172 points) the two points once tolerated were the
-    # blade's far edge, into which the palm closed (grasping bench, crop scene, seeds 0-4:
-    # top-10 0.802 with 2, 0.823 with 1, 0.836 with 0)
-    object_collision_tolerance: int = 0
-    # Points of the guessed back (mirrored, a fitted box's or the slab's faces) tolerated: a guess,
-    # off by millimetres at its rim (with none tolerated the mug held on seed 9 had no grasp)
-    unseen_collision_tolerance: int = 2
+    object_collision_tolerance: int = 2  # stray points (sensor noise) tolerated in the gripper's margin
+    # Seen object points tolerated inside the open gripper itself (its boxes without the margin)
+    # and its approach corridor: none. Noise strays reach the margin, not 2 mm deep into the palm;
+    # on a sparse cloud (a table knife's blade seen edge-on: 172 points) the two points tolerated
+    # before were the blade's far edge, and seven of the ten best grasps closed the palm on it.
+    # None: only the margin's tolerance.
+    object_core_tolerance: int | None = 0
     # Clearance (m) kept between the open gripper and object points: a partial view
     # underestimates the object, mostly at its silhouette, where the fingers pass.
     object_margin: float = 0.006
@@ -511,8 +509,12 @@ def _geometry(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> _Geome
     box = gr.closing_region(gr.MAX_WIDTH)
     inside_grid = _in_box(local, box.center, box.half_extents)
     hit = swept_gripper_mask(local, gr.MAX_WIDTH, m, corr) & ~inside_grid
-    collide = ((hit & frame.observed).sum(axis=1) > params.object_collision_tolerance) | (
-        (hit & ~frame.observed).sum(axis=1) > params.unseen_collision_tolerance)
+    collide = hit.sum(axis=1) > params.object_collision_tolerance
+    if params.object_core_tolerance is not None:
+        # the few hits again without the margin (sparse): seen points inside the gripper itself
+        hg, hn = np.nonzero(hit & frame.observed)
+        core = swept_gripper_mask(local[hg, hn][None], gr.MAX_WIDTH, 0.0, corr)[0]
+        collide |= np.bincount(hg[core], minlength=G) > params.object_core_tolerance
     gi, ni = np.nonzero(inside_grid)
     pts = local[gi, ni]                                              # (S, 3)
     inside_all = np.ones(len(gi), bool)

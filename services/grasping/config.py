@@ -50,11 +50,11 @@ class GraspingConfig(ServiceConfig):
     keep_best_margin: float = Field(default=0.5, ge=0, le=1,
                                     description="last frame's best stays first while within this fraction of the top")
     hand_margin: float = Field(default=0.01, ge=0, description="clearance (m) of the gripper from hand points")
-    object_collision_tolerance: int = Field(
+    object_core_tolerance: int | None = Field(
         default=0, ge=0,
-        description="seen object points tolerated inside the open gripper or its approach (0: none; the voxel "
-                    "averaging removes the strays of depth noise, and 2 let the palm close on a thin blade's edge; "
-                    "two points of the guessed unseen back are always tolerated)")
+        description="seen object points tolerated inside the open gripper itself (no margin) or its approach "
+                    "(0: none; depth-noise strays reach the margin, where two are tolerated, not the palm; "
+                    "tolerating two there let the palm close on a thin blade's edge; null = only the margin's)")
     camera_position: tuple[float, float, float] | None = Field(
         default=(0.30, -0.85, 0.50),
         description="camera position in base (the sim's by default): orients normals and mirrors the visible "

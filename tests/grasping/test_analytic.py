@@ -68,15 +68,16 @@ def test_grasp_frames_follow_the_convention(bottle, rng):
     assert np.all(widths <= gr.MAX_WIDTH)
     tcp = gr.grasp_to_tcp(poses)[:, :3, 3]
     assert np.all(np.linalg.norm(tcp[:, :2] - OBJ[:2], axis=1) < 0.03 + 0.05)  # radius + reach
-    # the open gripper meets no seen object point and at most a few of the guessed back's
+    # the open gripper meets no seen object point and at most a few stray guessed ones (the
+    # margin about it tolerates sensor noise)
     for k in range(len(poses)):
         local = (frame.points - poses[k, :3, 3]) @ poses[k, :3, :3]
         in_any = np.zeros(len(local), bool)
         for box in gr.gripper_boxes():
             in_any |= np.all(np.abs(local - box.center) <= box.half_extents, axis=1)
         in_any &= ~inside[k]
-        assert (in_any & frame.observed).sum() <= P.object_collision_tolerance == 0
-        assert (in_any & ~frame.observed).sum() <= P.unseen_collision_tolerance
+        assert (in_any & frame.observed).sum() <= P.object_core_tolerance == 0
+        assert in_any.sum() <= P.object_collision_tolerance
     # the closing axis of a side grasp of an upright bottle is horizontal
     assert np.median(np.abs(poses[:, 2, 1])) < 0.5
 
@@ -184,9 +185,7 @@ def test_a_sheet_is_not_given_a_mirrored_back_and_is_pinched_at_its_edge(rng):
     assert np.all(np.abs(edges[:, :3, 1] @ normal) > 0.95)
     assert np.all(np.abs(edges[:, :3, 2] @ normal) < 0.3)
     s, w = analytic.score(frame, edges, params)
-    # (the others bring the palm, 20 cm wide, within its margin of the sheet's ragged edge or a
-    # corner: no seen point may lie in the open gripper)
-    assert (s > 0).sum() >= max(3, len(edges) // 5)
+    assert (s > 0).sum() >= len(edges) // 3
     assert np.all(w[s > 0] < 0.02)  # closes on the sheet's thickness
     # and the sampler returns grasps for it
     p, s, _ = analytic.sample(frame, 50, rng, params)
