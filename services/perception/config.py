@@ -45,9 +45,11 @@ class CropConfig(BaseModel):
     )
     palm_min_confidence: float = Field(default=0.3, ge=0.0, le=1.0)
     fingertip_radius_m: float = Field(
-        default=0.015, ge=0.0,
+        default=0.025, ge=0.0,
         description="the tracked thumb and hand tips join the hand cloud as spheres of points of this radius: a "
-                    "fingertip behind the object is unseen by the camera, yet the fingers close on it (0 = off)")
+                    "fingertip behind the object is unseen by the camera, yet the fingers close on it (0 = off; 2.5 cm "
+                    "since 23 Dec: a pad met the middle phalanx of a finger wrapped round the mayo bottle 3.3 cm from "
+                    "the tracked tip, past the 1.5 cm sphere)")
     fingertip_smoothing: float = Field(
         default=0.3, ge=0.0, le=1.0,
         description="weight of a new frame in the running average of the tips' offset from the palm (the tracker's "
