@@ -1,10 +1,13 @@
-"""Helpers for tests: polling, and child processes with their output in a log file."""
+"""Helpers for tests: polling, child processes with their output in a log file, bench scripts as
+modules, and small MCAP recordings written from messages."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -68,3 +71,31 @@ class Proc:
     def kill(self) -> None:
         self.proc.kill()
         self.proc.wait()
+
+
+def load_bench(name: str):
+    """bench/<name>.py as a module (the benchmarks are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "bench" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def write_recording(path: Path, msgs: list, cell: str = "cell0") -> None:
+    """An MCAP file as `handover record` writes it: one channel per key under handover/<cell>/,
+    msgpack messages logged at their header stamps. ``msgs``: (key, message) pairs in order."""
+    from mcap.writer import Writer
+
+    from common import codec
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        chans: dict[str, int] = {}
+        for key, msg in msgs:
+            if key not in chans:
+                chans[key] = w.register_channel(f"handover/{cell}/{key}", "msgpack", 0)
+            t = msg.header.stamp_ns
+            w.add_message(chans[key], log_time=t, publish_time=t, data=codec.encode(msg))
+        w.finish()

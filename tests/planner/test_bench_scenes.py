@@ -3,29 +3,22 @@ recording picks presented (clouds, grasps) pairs with the nearest robot state.""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.writer import Writer
 
-from common import codec
 from common import messages as m
 from common.geometry import make_transform, matrix_to_pose
 from services.planner.config import PlannerConfig
+from tests.support import ROOT, load_bench, write_recording
 
-ROOT = Path(__file__).resolve().parents[2]
 MS = 1_000_000
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_planner", ROOT / "bench" / "planner.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("planner")
 
 
 def test_shipped_sim_scenes_load_as_planner_inputs(bench):
@@ -47,19 +40,6 @@ def test_shipped_sim_scenes_load_as_planner_inputs(bench):
     for a, b in sim.sequences:
         stamps = [sim.stamp(f) for f in range(a, b)]
         assert stamps == sorted(stamps) and len({sim.episode(f) for f in range(a, b)}) == 1
-
-
-def _write(path: Path, msgs: list[tuple[str, m.Message]]) -> None:
-    with open(path, "wb") as f:
-        w = Writer(f)
-        w.start()
-        chans: dict[str, int] = {}
-        for key, msg in msgs:
-            if key not in chans:
-                chans[key] = w.register_channel(f"handover/cell0/{key}", "msgpack", 0)
-            t = msg.header.stamp_ns
-            w.add_message(chans[key], log_time=t, publish_time=t, data=codec.encode(msg))
-        w.finish()
 
 
 def test_extraction_pairs_grasps_with_their_clouds_while_presented(bench, tmp_path):
@@ -87,7 +67,7 @@ def test_extraction_pairs_grasps_with_their_clouds_while_presented(bench, tmp_pa
             scores=np.full(5, 0.6, np.float32), ids=np.arange(5) + k, widths=np.full(5, 0.04, np.float32))))
     ep("end", 5000 * MS)
     rec = tmp_path / "rec.mcap"
-    _write(rec, msgs)
+    write_recording(rec, msgs)
     out = tmp_path / "scenes.npz"
     info = bench.extract_scenes([rec], out, n_scenes=10, seq_s=2.0, min_seq_s=1.0)
     assert info["scenes"] == 10 and info["sequences"] >= 1

@@ -3,15 +3,11 @@ came to the giver (far at home, zero with the hand put into the giver's palm).""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.writer import Writer
 
-from common import codec
 from common import messages as m
 from common.geometry import matrix_to_pose
 from common.robot.ik import solve_ik_one
@@ -19,33 +15,15 @@ from common.robot.kinematics import PandaKinematics
 from common.robot.limits import Q_HOME
 from services.sim.scenario import load_scenario
 from services.sim.world import World
+from tests.support import load_bench, write_recording
 
-ROOT = Path(__file__).resolve().parents[2]
 MS = 1_000_000
 SCENARIO = "systematic_banana_flat"
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_giver_clearance", ROOT / "bench" / "giver_clearance.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # its dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def _write(path: Path, msgs: list[tuple[str, m.Message]]) -> None:
-    with open(path, "wb") as f:
-        w = Writer(f)
-        w.start()
-        chans = {}
-        for key, msg in msgs:
-            if key not in chans:
-                sid = w.register_schema(type(msg).__name__, "msgpack", b"")
-                chans[key] = w.register_channel("handover/cell0/" + key, "msgpack", sid)
-            t = msg.header.stamp_ns
-            w.add_message(chans[key], log_time=t, publish_time=t, data=codec.encode(msg))
-        w.finish()
+    return load_bench("giver_clearance")
 
 
 def _recording(path: Path, q_at) -> None:
@@ -60,7 +38,7 @@ def _recording(path: Path, q_at) -> None:
                                                  dq=np.zeros(7), gripper_width=0.08, ee_pose=ee)))
     msgs.append(("sim/episode", m.EpisodeEvent(header=m.Header(stamp_ns=6100 * MS), event="end", scenario=SCENARIO,
                                                object="banana", success=False, flags=["timeout"])))
-    _write(path, msgs)
+    write_recording(path, msgs)
 
 
 def test_the_robot_at_home_is_far_from_the_giver_and_a_hand_in_the_palm_is_not(bench, tmp_path):
