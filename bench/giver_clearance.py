@@ -88,7 +88,7 @@ def closest_approach(ep: Episode, cap: float, every: int = 3) -> dict:
     """Replay one episode into a fresh World; the smallest robot-giver distance overall and in
     the grasp state."""
     from services.sim.scenario import load_scenario
-    from services.sim.world import World, mat_to_quat
+    from services.sim.world import World
 
     w = World(load_scenario(ep.scenario), ep.seed)
     m, d = w.model, w.data
@@ -106,10 +106,8 @@ def closest_approach(ep: Episode, cap: float, every: int = 3) -> dict:
             break
         if i % every:
             continue
-        d.mocap_pos[w.palm_mocap] = palm[:3, 3]
-        d.mocap_quat[w.palm_mocap] = mat_to_quat(palm[:3, :3])
-        d.qpos[w.robot.qadr] = q
-        d.qpos[w.robot.finger_qadr] = width / 2
+        w.set_palm(palm)
+        w.set_arm(q, width)
         mujoco.mj_kinematics(m, d)
         for a in robot:
             for b in giver:

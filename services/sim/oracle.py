@@ -198,8 +198,7 @@ class OracleHandover:
         d.qpos[:] = w.data.qpos
         d.mocap_pos[:] = w.data.mocap_pos
         d.mocap_quat[:] = w.data.mocap_quat
-        d.qpos[w.robot.qadr] = q
-        d.qpos[w.robot.finger_qadr] = 0.04
+        w.set_arm(q, data=d)
         human = np.flatnonzero(w.geom_human | (w.geom_object if with_object else False))
         saved = m.geom_margin[human].copy()
         m.geom_margin[human] = clearance_m

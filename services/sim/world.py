@@ -376,10 +376,9 @@ class World:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         # The arm starts at home with the gripper open (panda.xml's keyframe "home").
-        d.qpos[self.robot.qadr] = Q_HOME
-        d.qpos[self.robot.finger_qadr] = 0.04
+        self.set_arm(Q_HOME)
         palm = self.script.palm_pose(0.0, False)
-        self._set_palm(palm)
+        self.set_palm(palm)
         if self.obj_qadr >= 0:
             T = palm @ self.grip_pose
             d.qpos[self.obj_qadr:self.obj_qadr + 3] = T[:3, 3]
@@ -425,9 +424,18 @@ class World:
         d.qvel[:] = 0.0
 
     # --- running -----------------------------------------------------------------------------
-    def _set_palm(self, T: np.ndarray) -> None:
-        self.data.mocap_pos[self.palm_mocap] = T[:3, 3]
-        self.data.mocap_quat[self.palm_mocap] = mat_to_quat(T[:3, :3])
+    def set_palm(self, T: np.ndarray, data: mujoco.MjData | None = None) -> None:
+        """Put the giver's palm (its mocap body) at T; the weld carries the object in dynamics."""
+        d = self.data if data is None else data
+        d.mocap_pos[self.palm_mocap] = T[:3, 3]
+        d.mocap_quat[self.palm_mocap] = mat_to_quat(T[:3, :3])
+
+    def set_arm(self, q: np.ndarray, finger_width: float = 0.08, data: mujoco.MjData | None = None) -> None:
+        """Put the arm at joint angles q and the fingers at finger_width (m between the pads),
+        without dynamics: for resets and kinematic replays (`mujoco.mj_kinematics` after)."""
+        d = self.data if data is None else data
+        d.qpos[self.robot.qadr] = q
+        d.qpos[self.robot.finger_qadr] = finger_width / 2
 
     @property
     def time(self) -> float:
@@ -441,7 +449,7 @@ class World:
     def tick(self) -> None:
         m, d = self.model, self.data
         t = float(d.time)
-        self._set_palm(self.script.palm_pose(t + self.control_dt, self.robot.moving()))
+        self.set_palm(self.script.palm_pose(t + self.control_dt, self.robot.moving()))
         self.robot.update(t, self.control_dt)
         mujoco.mj_step(m, d, nstep=self.substeps)
         c = self.contacts()
