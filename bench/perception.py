@@ -34,7 +34,6 @@ import numpy as np  # noqa: E402
 
 from common import codec  # noqa: E402
 from common import messages as m  # noqa: E402
-from common.geometry import matrix_to_pose  # noqa: E402
 from services.perception import synthetic as syn  # noqa: E402
 from services.perception.config import DEFAULT_MODEL, CropConfig, NetConfig, PerceptionConfig  # noqa: E402
 from services.perception.pipeline import Extractor  # noqa: E402
@@ -115,9 +114,8 @@ def speed(ex: Extractor, frames, repeats: int) -> dict:
             frame = codec.decode(data, m.RgbdFrame)
             res = ex.process(frame, body, q)
             if res.reason is None:
-                codec.encode(m.HandObjectClouds(
-                    header=m.Header(stamp_ns=frame.header.stamp_ns, source_stamp_ns=frame.header.stamp_ns),
-                    hand_points=res.hand_points, object_points=res.object_points, palm=matrix_to_pose(res.palm_base)))
+                codec.encode(res.message(m.Header(stamp_ns=frame.header.stamp_ns,
+                                                  source_stamp_ns=frame.header.stamp_ns), None))
             times.append(time.perf_counter() - t0)
     t = np.array(times[len(frames):] if repeats > 1 else times)  # first pass warms up
     return {"fps": float(1.0 / t.mean()), "p50_ms": float(np.median(t) * 1e3), "p99_ms": float(np.percentile(t, 99) * 1e3)}

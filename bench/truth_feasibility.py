@@ -33,7 +33,6 @@ import numpy as np  # noqa: E402
 
 from common import codec  # noqa: E402
 from common import messages as m  # noqa: E402
-from common.geometry import matrix_to_pose  # noqa: E402
 
 OBJECT = 2  # sim/truth label (common.messages.GroundTruth)
 
@@ -117,8 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             stamp = m.Header(stamp_ns=frame.header.stamp_ns)
             gs = m.GraspSet(header=stamp, poses=st.poses[:n], scores=st.scores[:n].astype(np.float32),
                             ids=st.ids[:n], widths=st.widths[:n].astype(np.float32))
-            cl = m.HandObjectClouds(header=stamp, hand_points=res.hand_points, object_points=res.object_points,
-                                    palm=matrix_to_pose(res.palm_base), crop_radius_m=cfg.crop.radius_m)
+            cl = res.message(stamp, cfg.crop.radius_m)
             if planner_bench.oracle_feasible(planner, gs, cl, q, rng, rejected=row["rejected"]):
                 row["feasible"] += 1
     for row in out.values():

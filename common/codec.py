@@ -121,7 +121,7 @@ def decode_any(data: bytes | bytearray | memoryview) -> Message:
 
 
 def _validate(cls: type[M], version: Any, obj: dict) -> M:
-    if version != cls.SCHEMA_VERSION:
+    if version != cls.SCHEMA_VERSION and version not in cls.READS_VERSIONS:
         raise DecodeError(
             f"{cls.__name__} schema version {version!r} is not the supported {cls.SCHEMA_VERSION}; "
             "upgrade the older side of the deployment"

@@ -14,6 +14,8 @@ Conventions that every service relies on:
 
 Changing a message: bump its ``SCHEMA_VERSION`` when old readers would misread new bytes;
 decoders refuse versions they do not know (`DecodeError`), so a mixed deployment fails loudly.
+A version whose bytes the new fields' defaults fully describe (a field added with a default)
+goes into ``READS_VERSIONS``, so recordings made before the change still replay.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ class Message(Model):
     """A top-level bus message. Subclasses set SCHEMA_VERSION; codec writes it beside the type."""
 
     SCHEMA_VERSION: ClassVar[int] = 1
+    READS_VERSIONS: ClassVar[tuple[int, ...]] = ()  # older versions this one decodes as well
     header: Header
 
 
@@ -123,7 +126,7 @@ class RgbdFrame(Message):
         return depth
 
 
-BODY_JOINTS = ("wrist", "palm", "hand_tip", "thumb")
+BODY_JOINTS = ("wrist", "palm", "hand_tip", "thumb", "elbow")
 
 
 class Keypoint(Model):
@@ -132,10 +135,17 @@ class Keypoint(Model):
 
 
 class BodyFrame(Message):
-    """camera/body: hand keypoints of the tracked person, in the camera frame (header.frame_id)."""
+    """camera/body: hand keypoints of the tracked person, in the camera frame (header.frame_id).
 
+    The Azure Kinect body tracker's WRIST, HAND, HANDTIP, THUMB and ELBOW joints (the paper used
+    the first four). ``elbow`` is optional (v2): a hand-only tracker has none; where it is there,
+    the forearm's direction comes from a 26 cm baseline instead of the wrist's 8 cm to the palm.
+    """
+
+    SCHEMA_VERSION: ClassVar[int] = 2
+    READS_VERSIONS: ClassVar[tuple[int, ...]] = (1,)
     tracked: bool
-    keypoints: dict[Literal["wrist", "palm", "hand_tip", "thumb"], Keypoint] = Field(default_factory=dict)
+    keypoints: dict[Literal["wrist", "palm", "hand_tip", "thumb", "elbow"], Keypoint] = Field(default_factory=dict)
 
 
 # --- perception / grasping -------------------------------------------------------------------
@@ -148,13 +158,17 @@ class HandObjectClouds(Message):
 
     ``crop_radius_m``: the points were cropped to this sphere about ``palm.position`` (the paper's
     20 cm), so an object point near its surface may be a cut, not the object's end (v2).
+    ``elbow``: the tracked elbow (base frame) when the body tracker gave one confidently (v3);
+    the forearm runs from it to the palm.
     """
 
-    SCHEMA_VERSION: ClassVar[int] = 2
+    SCHEMA_VERSION: ClassVar[int] = 3
+    READS_VERSIONS: ClassVar[tuple[int, ...]] = (2,)
     hand_points: Array(np.float32, (None, 3), max_elems=MAX_POINTS * 3)
     object_points: Array(np.float32, (None, 3), max_elems=MAX_POINTS * 3)
     palm: Pose
     crop_radius_m: float | None = Field(default=None, gt=0.0, le=2.0)
+    elbow: tuple[float, float, float] | None = None
 
 
 MAX_GRASPS = 2_000

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from common import messages as m
-from common.geometry import pose_to_matrix
+from common.geometry import matrix_to_pose, pose_to_matrix
 from services.perception.cloud import (
     CameraModel,
     HoleFill,
@@ -94,6 +94,14 @@ class CloudResult:
     is_hand: np.ndarray | None = None
     kept: np.ndarray | None = None
     n_hidden: int = 0  # points of earlier frames added because the robot hides them now (memory.py)
+    elbow_base: np.ndarray | None = None  # (3,) the tracked elbow in base, when confident
+
+    def message(self, header: m.Header, crop_radius_m: float | None) -> m.HandObjectClouds:
+        """The perception/clouds message of a published result (the service's, and the benches')."""
+        return m.HandObjectClouds(
+            header=header, hand_points=self.hand_points, object_points=self.object_points,
+            palm=matrix_to_pose(self.palm_base), crop_radius_m=crop_radius_m,
+            elbow=None if self.elbow_base is None else tuple(float(v) for v in self.elbow_base))
 
 
 def decode_color(img: m.Image) -> np.ndarray | None:
@@ -292,9 +300,10 @@ class Extractor:
         if len(obj) < c.min_object_points:
             reason = "no_object_points"
             detail = f"{len(obj)} object points after labelling and self-filtering"
+        elbow = transform_points(T_base_cam, kp["elbow"][None])[0] if "elbow" in kp else None
         return CloudResult(
             reason, hand, obj, palm_base, crop.roi, mask, len(crop.points), crop.flying, n_robot, detail, timings,
-            crop.pixels, is_hand, keep, n_hidden_hand + n_hidden_obj,
+            crop.pixels, is_hand, keep, n_hidden_hand + n_hidden_obj, elbow,
         )
 
 

@@ -23,7 +23,6 @@ from collections import deque
 import numpy as np
 
 from common import messages as m
-from common.geometry import matrix_to_pose
 from common.service import Service, run_service
 from services.perception import drivers
 from services.perception.config import PerceptionConfig
@@ -142,11 +141,8 @@ class PerceptionService(Service):
             return
         stamp = frame.header.stamp_ns
         self.seq += 1
-        self.pub.put(m.HandObjectClouds(
-            header=m.Header(stamp_ns=stamp, seq=self.seq, frame_id="base", source_stamp_ns=stamp),
-            hand_points=res.hand_points, object_points=res.object_points, palm=matrix_to_pose(res.palm_base),
-            crop_radius_m=self.config.crop.radius_m,
-        ))
+        self.pub.put(res.message(m.Header(stamp_ns=stamp, seq=self.seq, frame_id="base", source_stamp_ns=stamp),
+                                 self.config.crop.radius_m))
         self.metrics.count("published")
         if res.n_robot:
             self.metrics.count("robot_points_removed", res.n_robot)

@@ -50,13 +50,41 @@ def palm_points(palm: np.ndarray, radius_m: float, n: int = 64) -> np.ndarray:
     return (np.asarray(palm, float)[:3, 3] + radius_m * unit).astype(np.float32)
 
 
+def elbow_direction(clouds: m.HandObjectClouds, min_baseline_m: float = 0.12) -> np.ndarray | None:
+    """(3,) unit vector from the tracked elbow to the palm keypoint, or None where the clouds
+    carry no elbow or it lies within ``min_baseline_m`` of the palm (a tracking error: the
+    forearm is 20-30 cm long)."""
+    if clouds.elbow is None:
+        return None
+    x = np.asarray(clouds.palm.position, float) - np.asarray(clouds.elbow, float)
+    n = float(np.linalg.norm(x))
+    return x / n if n >= min_baseline_m else None
+
+
+def forearm_frame(clouds: m.HandObjectClouds) -> np.ndarray:
+    """(4, 4) the palm pose with its x along the forearm: `elbow_direction` where there is one,
+    else the palm frame's own x (wrist to palm: the same line, from keypoints 8 cm apart). The y
+    and z axes are made orthogonal to that x; `forearm_points` and the turn detector use x only."""
+    T = pose_to_matrix(clouds.palm)
+    x = elbow_direction(clouds)
+    if x is None:
+        return T
+    z = T[:3, 2] - (T[:3, 2] @ x) * x
+    if float(np.linalg.norm(z)) < 1e-6:
+        z = np.cross(x, [0.0, 0.0, 1.0] if abs(x[2]) < 0.9 else [1.0, 0.0, 0.0])
+    z /= np.linalg.norm(z)
+    out = T.copy()
+    out[:3, 0], out[:3, 1], out[:3, 2] = x, np.cross(z, x), z
+    return out
+
+
 def giver_arm_points(clouds: m.HandObjectClouds, cfg: PlannerConfig,
                      earlier: list[np.ndarray] | tuple = ()) -> np.ndarray:
     """The giver's unseen parts: the palm sphere (`palm_points`, when ``palm_radius_m`` > 0), and
-    the forearm cylinders (`forearm_points`) behind this frame's palm and behind each of the
-    ``earlier`` palm poses (4, 4) whose forearm direction differs by ``forearm_history_deg`` from
+    the forearm cylinders (`forearm_points`) behind this frame's palm (along `forearm_frame`) and
+    behind each of the ``earlier`` such frames (4, 4) whose forearm direction differs by ``forearm_history_deg`` from
     the ones already taken (when ``forearm_radius_m`` > 0)."""
-    palm_T = pose_to_matrix(clouds.palm)
+    palm_T = forearm_frame(clouds)
     palm = palm_points(palm_T, cfg.palm_radius_m) if cfg.palm_radius_m > 0 else np.zeros((0, 3), np.float32)
     if cfg.forearm_radius_m <= 0:
         return palm

@@ -38,6 +38,8 @@ from services.planner.config import PlannerConfig
 from services.planner.checks import RobotChecker
 from services.planner.obstacles import (
     check_points,
+    elbow_direction,
+    forearm_frame,
     giver_arm_points,
     limit_push,
     limit_push_at_palm,
@@ -159,7 +161,7 @@ class Planner:
         horizon = stamp - int(self.config.forearm_history_s * 1e9)
         earlier = [T for s, T in self._palms if horizon <= s < stamp]
         if not self._palms or self._palms[-1][0] != stamp:
-            self._palms.append((stamp, pose_to_matrix(clouds.palm)))
+            self._palms.append((stamp, forearm_frame(clouds)))
         self._palms = [(s, T) for s, T in self._palms if s >= horizon]
         return earlier
 
@@ -405,11 +407,13 @@ class Planner:
             if not line_reachable:
                 self.metrics.count("line_unreachable_here")
         palm = None if clouds is None else clouds.palm.position
+        elbow = None if clouds is None else elbow_direction(clouds)
         return Observation(
             line_reachable=line_reachable,
             now_ns=now_ns, robot_fresh=fresh["robot"], vision_fresh=vision_fresh, hand_visible=hand_visible,
             palm_position=palm, palm_stamp_ns=None if clouds is None else clouds.header.stamp_ns,
             palm_axis=None if clouds is None else tuple(pose_to_matrix(clouds.palm)[:3, 0]),
+            elbow_axis=None if elbow is None else tuple(elbow),
             has_grasp=sel is not None and sel.found,
             standoff_pos_err_m=s_err, standoff_rot_err_rad=r_err, retreat_err_m=retreat_err,
             drop_err_m=drop_err, home_err_rad=home_err,

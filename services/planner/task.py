@@ -28,7 +28,10 @@ Choices written down here (the paper is silent on them):
   the robot keeps clear
   (`HoldOff`, the clear pose) and approaches again ``turn_hold_s`` after it stops: the grasp
   chosen before is stale, and the forearm sweeps the space around the object. The palm's
-  position says nothing here: it stays put while the arm turns about it.
+  position says nothing here: it stays put while the arm turns about it. Where the tracker
+  gives the elbow, the same test runs on the elbow-to-palm line too, at ``turn_elbow_angle_deg``
+  over ``turn_elbow_recent_s`` (its baseline is four times the wrist's), and either detector
+  holds the approach off.
 - Stale or future-stamped vision inputs (clouds, grasps) never start or continue an approach or
   a grasp: the robot holds where it is (`Pause`) for as long as vision stays stale (a dead
   camera or perception process says nothing about where the hand is), and goes home once fresh
@@ -73,6 +76,8 @@ class TaskParams:
     turn_recent_s: float = 0.25
     turn_reference_s: float = 1.0
     turn_hold_s: float = 0.5
+    turn_elbow_angle_deg: float = 12.0
+    turn_elbow_recent_s: float = 0.2
     hand_lost_s: float = 0.5
     present_reach_m: float = 0.9
     at_standoff_pos_m: float = 0.02
@@ -103,6 +108,7 @@ class Observation:
     palm_position: tuple[float, float, float] | None = None
     palm_stamp_ns: int | None = None
     palm_axis: tuple[float, float, float] | None = None  # the palm frame's x: wrist to palm, along the forearm
+    elbow_axis: tuple[float, float, float] | None = None  # elbow to palm, where the tracker gave the elbow
     has_grasp: bool = False
     standoff_pos_err_m: float | None = None
     standoff_rot_err_rad: float | None = None
@@ -380,12 +386,17 @@ class TaskModel:
                                        self.params.still_window_s)
         self.turn = TurnDetector(self.params.turn_angle_deg, self.params.turn_recent_s,
                                  self.params.turn_reference_s, self.params.turn_hold_s)
+        # the same test on the elbow-to-palm line: a 31 cm baseline, a quarter of the wrist's
+        # angular noise, so a lower angle over fewer frames sees a turn sooner
+        self.turn_elbow = TurnDetector(self.params.turn_elbow_angle_deg, self.params.turn_elbow_recent_s,
+                                       self.params.turn_reference_s, self.params.turn_hold_s)
 
     def reset(self) -> None:
         """A new episode: forget attempts, latches and the palm history."""
         self.mem = Memory()
         self.still.reset()
         self.turn.reset()
+        self.turn_elbow.reset()
 
     def choose(self, w: World) -> Action:
         for action in reversed(self.actions):
@@ -408,6 +419,8 @@ class TaskModel:
                     mem.presented = True
             if obs.palm_axis is not None:
                 self.turn.update(obs.palm_stamp_ns or now, obs.palm_axis)
+            if obs.elbow_axis is not None:
+                self.turn_elbow.update(obs.palm_stamp_ns or now, obs.elbow_axis)
         if obs.vision_fresh:
             hand_present = mem.hand_last_seen_ns is not None and now - mem.hand_last_seen_ns <= p.hand_lost_s * 1e9
             mem.hand_present = hand_present
@@ -473,7 +486,7 @@ class TaskModel:
             vision_fresh=obs.vision_fresh,
             hand_present=hand_present,
             presented=mem.presented,
-            turning=self.turn.turning(obs.palm_stamp_ns or now),
+            turning=self.turn.turning(obs.palm_stamp_ns or now) or self.turn_elbow.turning(obs.palm_stamp_ns or now),
             has_grasp=obs.has_grasp,
             at_standoff=at_standoff,
             gripper_open=gripper_open,

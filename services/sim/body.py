@@ -2,12 +2,13 @@
 
 Sits between the world (ground-truth keypoints of services/sim/human.py) and the camera/body
 publisher of the sim service. The paper used the Kinect body tracker's wrist, hand, hand-tip and
-thumb joints to find the hand (it crops 20 cm around the palm); what matters downstream is
+thumb joints to find the hand (it crops 20 cm around the palm); we add the elbow (the same
+tracker gives it) for the forearm's direction. What matters downstream is
 that the tracker is late, noisy and sometimes loses the hand:
 
 - frames at `rate_hz` (15 Hz), each stamped with its capture time but delivered `latency_s`
   later (users report about 0.2 s);
-- Gaussian noise per keypoint, larger on the hand tip and thumb; one shared offset per frame
+- Gaussian noise per keypoint, larger on the hand tip, thumb and elbow; one shared offset per frame
   on top (the tracker fits a skeleton, so joints err together);
 - dropouts as a two-state Markov chain (lose the hand with `dropout_start` per frame, find it
   again with `dropout_end`), and no tracking when the palm is outside the camera's view.
@@ -25,7 +26,7 @@ import numpy as np
 from common.messages import BODY_JOINTS, Intrinsics
 from services.sim.config import BodyTrackingConfig
 
-_CONFIDENCE = {"wrist": 0.9, "palm": 0.9, "hand_tip": 0.6, "thumb": 0.6}
+_CONFIDENCE = {"wrist": 0.9, "palm": 0.9, "hand_tip": 0.6, "thumb": 0.6, "elbow": 0.8}
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,9 @@ class BodyTrackerSim:
     def __init__(self, cfg: BodyTrackingConfig, rng: np.random.Generator):
         self.cfg = cfg
         self.rng = rng
+        # the elbow draws its noise from its own stream (spawning does not advance ``rng``), so
+        # the other joints' noise, and every run's giver, is the same as before it was tracked
+        self.elbow_rng = rng.spawn(1)[0]
         self.period = 1.0 / cfg.rate_hz
         self.next_capture = 0.0
         self.lost = False
@@ -71,9 +75,10 @@ class BodyTrackerSim:
             for name in BODY_JOINTS:
                 if name not in cam:
                     continue
-                std = cfg.tip_noise_m if name in ("hand_tip", "thumb") else cfg.noise_m
-                pos = cam[name] + shared + rng.normal(0.0, std, 3)
-                conf = float(np.clip(_CONFIDENCE[name] + rng.normal(0.0, 0.05), 0.05, 1.0))
+                std = {"hand_tip": cfg.tip_noise_m, "thumb": cfg.tip_noise_m, "elbow": cfg.elbow_noise_m}.get(name, cfg.noise_m)
+                r = self.elbow_rng if name == "elbow" else rng
+                pos = cam[name] + shared + r.normal(0.0, std, 3)
+                conf = float(np.clip(_CONFIDENCE[name] + r.normal(0.0, 0.05), 0.05, 1.0))
                 kps[name] = (pos, conf)
         self._pending.append(BodyObservation(t_s, t_s + cfg.latency_s, tracked, kps))
 

@@ -72,6 +72,7 @@ class BodyTrackingConfig(_Sub):
     latency_s: float = Field(default=0.2, ge=0, le=1.0, description="users report 0.2-0.25 s")
     noise_m: float = Field(default=0.008, ge=0, description="per-keypoint position noise std")
     tip_noise_m: float = Field(default=0.015, ge=0, description="hand tip and thumb are noisier")
+    elbow_noise_m: float = Field(default=0.012, ge=0, description="the elbow, under a sleeve, is noisier than the wrist")
     dropout_start: float = Field(default=0.02, ge=0, le=1, description="chance per frame to lose the hand")
     dropout_end: float = Field(default=0.35, ge=0, le=1, description="chance per frame to find it again")
 

@@ -13,8 +13,9 @@ Palm frame (the mocap body "human_palm"): origin at the centre of the palm's inn
 thumb of this right hand lies on -y. Fingers are static geometry posed for the grip (they have no
 joints: the object is welded, not held by friction).
 
-Names: every geom is "human/<part>"; sites "human/wrist", "human/palm", "human/hand_tip" and
-"human/thumb_tip" are the body tracker's joints (Azure Kinect's WRIST, HAND, HANDTIP, THUMB).
+Names: every geom is "human/<part>"; sites "human/wrist", "human/palm", "human/hand_tip",
+"human/thumb_tip" and "human/elbow" are the body tracker's joints (Azure Kinect's WRIST, HAND,
+HANDTIP, THUMB, ELBOW; the forearm is rigid with the palm here, so the elbow turns with it).
 
 Collision bits: contype HUMAN_CONTYPE (4), conaffinity HUMAN_CONAFFINITY (1): the hand meets
 anything with contype bit 1 (the robot, whose geoms keep MuJoCo's 1/1), so robot-hand contacts
@@ -326,7 +327,8 @@ def add_human(spec: mujoco.MjSpec, parent: mujoco.MjsBody, params: HandParams, g
     capsule("sleeve", elbow + (elbow - wrist) * 0.15, start, r_mid + 0.008 * s, params.sleeve_rgba, sleeve)
 
     middle_tip = [p * s for p in _finger_points("middle", pose.fingers["middle"])][-1]
-    sites = {"wrist": wrist, "palm": np.array([0.01 * s, 0, -hz * s]), "hand_tip": middle_tip, "thumb_tip": tpts[-1]}
+    sites = {"wrist": wrist, "palm": np.array([0.01 * s, 0, -hz * s]), "hand_tip": middle_tip, "thumb_tip": tpts[-1],
+             "elbow": elbow}
     site_names = {}
     for key, p in sites.items():
         body.add_site(name=f"{name}/{key}", pos=list(map(float, p)), size=[0.005, 0, 0], group=4)

@@ -545,7 +545,7 @@ class World:
         return TruthSample(self.object_pose(), self.palm_pose())
 
     def keypoints(self) -> dict[str, np.ndarray]:
-        """Ground-truth wrist, palm, hand tip and thumb positions in base (body tracker input)."""
+        """Ground-truth wrist, palm, hand tip, thumb and elbow positions in base (body tracker input)."""
         return {name: self.data.site_xpos[sid].copy() for name, sid in self._keypoint_sites}
 
 

@@ -125,6 +125,22 @@ def test_unknown_schema_version():
         codec.decode(_pack(obj), m.RobotState)
 
 
+def test_an_older_version_a_message_still_reads_decodes_with_the_new_fields_defaults():
+    """HandObjectClouds v3 added ``elbow`` (default None): a v2 recording still replays; a
+    version it does not read is refused."""
+    c = m.HandObjectClouds(header=m.Header(stamp_ns=1), hand_points=np.zeros((1, 3), np.float32),
+                           object_points=np.zeros((2, 3), np.float32), palm=m.Pose(position=(0.5, 0.0, 0.3)),
+                           crop_radius_m=0.2)
+    obj = _raw(c)
+    del obj["elbow"]
+    obj["v"] = 2
+    old = codec.decode(_pack(obj), m.HandObjectClouds)
+    assert old.elbow is None and old.crop_radius_m == 0.2
+    obj["v"] = 1
+    with pytest.raises(DecodeError, match="schema version 1"):
+        codec.decode(_pack(obj), m.HandObjectClouds)
+
+
 def test_wrong_message_type():
     with pytest.raises(DecodeError, match="RobotState"):
         codec.decode(codec.encode(m.Estop(header=m.Header(stamp_ns=1))), m.RobotState)

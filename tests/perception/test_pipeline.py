@@ -47,6 +47,24 @@ def test_ideal_mask_gives_the_true_hand_and_object_points_in_base():
     assert np.allclose(res.palm_base[:3, :3] @ res.palm_base[:3, :3].T, np.eye(3), atol=1e-9)
 
 
+def test_a_tracked_elbow_goes_to_the_clouds_in_base_and_none_without_one():
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene, T_base_cam=T_BASE_CAM)
+    ex = Extractor(TruthSegmenter(lab), CropConfig(voxel_m=0.0, flying_filter=False))
+    elbow_cam = np.asarray(scene.keypoints["wrist"]) + [0.0, 0.05, 0.27]
+    with_elbow = body.model_copy(update={"keypoints": {**body.keypoints, "elbow": m.Keypoint(
+        position=tuple(elbow_cam), confidence=0.8)}})
+    res = ex.process(frame, with_elbow)
+    assert res.reason is None
+    want = transform_points(T_BASE_CAM, elbow_cam[None])[0]
+    np.testing.assert_allclose(res.elbow_base, want, atol=1e-6)
+    msg = res.message(m.Header(stamp_ns=frame.header.stamp_ns), 0.2)
+    np.testing.assert_allclose(msg.elbow, want, atol=1e-6)
+    assert msg.crop_radius_m == 0.2 and len(msg.object_points) == len(res.object_points)
+    plain = ex.process(frame, body)
+    assert plain.elbow_base is None and plain.message(m.Header(stamp_ns=1), None).elbow is None
+
+
 def test_tracked_fingertips_join_the_hand_cloud():
     """A thumb behind the object is unseen by the camera; its tracked tip becomes hand points."""
     scene = syn.hand_scene()

@@ -8,6 +8,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from common import messages as m
+from common.geometry import pose_to_matrix
 from common.robot.paths import interpolate
 from services.planner.config import PlannerConfig
 from services.planner.planner import Planner
@@ -552,6 +553,34 @@ def test_the_forearm_is_every_recent_frames_cylinder(planner):
     assert high(obstacles_at(T0 + 66 * MS, flat_T)) > 0  # the raised arm is still there
     late = T0 + 66 * MS + int(cfg.forearm_history_s * 1e9) + 66 * MS
     assert high(obstacles_at(late, flat_T)) == 0  # and gone after the history
+
+
+def test_with_a_tracked_elbow_the_forearm_runs_from_the_elbow_to_the_palm(planner):
+    """Where the clouds carry the elbow, the forearm cylinder (and the turn detector's line) run
+    from it to the palm, whatever the palm frame's x says; an elbow nearer the palm than a
+    forearm can be is a tracking error and leaves the palm frame's x."""
+    from services.planner.obstacles import elbow_direction, forearm_frame, giver_arm_points
+
+    arm_only = planner.config.model_copy(update={"palm_radius_m": 0.0})
+    c = scene.clouds(T0)
+    palm = np.asarray(c.palm.position)
+    assert elbow_direction(c) is None
+    np.testing.assert_allclose(forearm_frame(c), pose_to_matrix(c.palm))
+    up = c.model_copy(update={"elbow": tuple(palm + [0.0, 0.0, -0.3])})  # the forearm hangs down
+    np.testing.assert_allclose(elbow_direction(up), [0.0, 0.0, 1.0])
+    F = forearm_frame(up)
+    np.testing.assert_allclose(F[:3, 0], [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(F[:3, :3] @ F[:3, :3].T, np.eye(3), atol=1e-9)
+    pts = giver_arm_points(up, arm_only)
+    assert pts[:, 2].max() < palm[2] - 0.05 and pts[:, 2].min() < palm[2] - 0.3  # below the palm
+    assert np.abs(pts[:, :2] - palm[:2]).max() < 0.041
+    near = c.model_copy(update={"elbow": tuple(palm + [0.0, 0.0, -0.05])})
+    assert elbow_direction(near) is None
+    np.testing.assert_allclose(forearm_frame(near), pose_to_matrix(c.palm))
+    # and the planner hands control that forearm
+    out = planner.tick(T0, scene.grasp_set(T0), up, scene.robot_state(T0, planner.q_home, planner.kin))
+    obs = np.asarray(out.command.obstacles)
+    assert (obs[:, 2] < palm[2] - 0.3).sum() >= 8
 
 
 def test_a_grasp_that_closed_on_nothing_is_not_tried_again_while_the_hand_stays(planner):

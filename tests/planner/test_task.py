@@ -265,6 +265,59 @@ def test_turn_detector_sees_a_turning_forearm_through_tracking_noise():
     assert last is not None and last <= 1.8 + 0.25 + 0.5 + 0.1
 
 
+def _min_jerk(x):
+    x = float(np.clip(x, 0.0, 1.0))
+    return x ** 3 * (10 - 15 * x + 6 * x * x)
+
+
+def test_the_elbow_line_sees_a_turn_sooner_than_the_wrist_line():
+    """The sim's tracker: 8 mm of noise on the palm and wrist keypoints (6 cm apart), 12 mm on
+    the elbow (31 cm back). The elbow test (12 degrees, 3 frames) never fires on a still arm and
+    sees a 1 s min-jerk turn by 90 degrees within 0.5 s of its start, before the wrist test."""
+    rng = np.random.default_rng(1)
+    p = TaskParams()
+    wrist = TurnDetector(p.turn_angle_deg, p.turn_recent_s, p.turn_reference_s, p.turn_hold_s)
+    elbow = TurnDetector(p.turn_elbow_angle_deg, p.turn_elbow_recent_s, p.turn_reference_s, p.turn_hold_s)
+
+    def seen_lines(deg):
+        palm = rng.normal(0.0, 0.008, 3)
+        return palm - (-_axis(deg) * 0.06 + rng.normal(0.0, 0.008, 3)), palm - (-_axis(deg) * 0.31 + rng.normal(0.0, 0.012, 3))
+
+    for k in range(1500):
+        _, e = seen_lines(0.0)
+        assert not elbow.update(k * 66 * MS, e)
+    earlier = 0
+    for trial in range(20):
+        wrist.reset()
+        elbow.reset()
+        first = {}
+        for k in range(45):
+            t = k * 66 * MS + trial * 3 * MS
+            w, e = seen_lines(90.0 * _min_jerk(t * 1e-9 - 1.0))
+            for name, det, axis in (("wrist", wrist, w), ("elbow", elbow, e)):
+                if det.update(t, axis) and name not in first:
+                    first[name] = t * 1e-9 - 1.0
+        assert 0.0 < first["elbow"] < 0.5
+        earlier += first["elbow"] < first.get("wrist", 9.0)
+    assert earlier >= 18
+
+
+def test_the_robot_holds_off_when_the_elbow_line_turns():
+    s = Sim()
+    s.run_until("approach", palm_axis=tuple(_axis(0)), elbow_axis=tuple(_axis(0)))
+    d = None
+    for k in range(6):  # 15 degrees a frame on the elbow line, the palm frame's x unchanged
+        d = s.tick(palm_axis=tuple(_axis(0)), elbow_axis=tuple(_axis(min(90.0, 15.0 * (k + 1)))))
+        if d.action == "hold_off":
+            break
+    assert d.action == "hold_off"
+    # the elbow test off: the same turn changes nothing
+    s = Sim(turn_elbow_angle_deg=0.0)
+    s.run_until("approach", palm_axis=tuple(_axis(0)), elbow_axis=tuple(_axis(0)))
+    for k in range(6):
+        assert s.tick(palm_axis=tuple(_axis(0)), elbow_axis=tuple(_axis(min(90.0, 15.0 * (k + 1))))).action == "approach"
+
+
 def test_the_robot_holds_off_while_the_giver_turns_the_object():
     s = Sim(turn_angle_deg=30.0)
     s.run_until("approach", palm_axis=tuple(_axis(0)))

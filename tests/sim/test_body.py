@@ -69,3 +69,20 @@ def test_same_seed_same_observations():
     for x, y in zip(a, b):
         for k in x.keypoints:
             assert np.array_equal(x.keypoints[k][0], y.keypoints[k][0])
+
+
+def test_the_elbow_is_tracked_with_its_own_noise_and_leaves_the_other_joints_as_they_were():
+    """The elbow (Kinect's ELBOW) comes with its own noise stream: the hand joints' noise of a
+    seed is the same with or without it, so runs of a seed keep their giver and tracking."""
+    with_elbow = dict(IN_VIEW, elbow=np.array([0.0, -0.28, 0.95]))
+    cfg = BodyTrackingConfig(dropout_start=0.0, elbow_noise_m=0.012)
+    a = [o for _, o in drive(BodyTrackerSim(cfg, np.random.default_rng(5)), 20.0, with_elbow)]
+    b = [o for _, o in drive(BodyTrackerSim(cfg, np.random.default_rng(5)), 20.0)]
+    assert all(set(o.keypoints) == set(with_elbow) for o in a)
+    for x, y in zip(a, b):
+        for k in IN_VIEW:
+            assert np.array_equal(x.keypoints[k][0], y.keypoints[k][0])
+    shared = np.array([o.keypoints["palm"][0] - IN_VIEW["palm"] for o in a])
+    err = np.array([o.keypoints["elbow"][0] - with_elbow["elbow"] for o in a]) - shared
+    assert 0.009 < err.std() < 0.016  # its own 12 mm (the frame's shared offset taken out with the palm's)
+

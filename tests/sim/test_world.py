@@ -101,6 +101,17 @@ def test_jab_at_the_hand_is_a_hand_contact():
     assert not end.success
 
 
+def test_the_tracked_elbow_sits_at_the_forearms_far_end_on_the_wrist_palm_line():
+    w = World(load_scenario("systematic_cereal_box_flat"), 0)
+    w.step_to(3.0)
+    kp = w.keypoints()
+    forearm = kp["wrist"] - kp["elbow"]
+    assert 0.2 < float(np.linalg.norm(forearm)) < 0.32  # 26 cm, scaled with the hand
+    hand = kp["palm"] - kp["wrist"]
+    cos = float(forearm @ hand) / float(np.linalg.norm(forearm) * np.linalg.norm(hand))
+    assert cos > np.cos(np.radians(5.0))
+
+
 def test_dropped_object_is_a_drop():
     w = World(load_scenario("systematic_mayo_bottle_flat"), 0, judge=JudgeConfig())
     w.step_to(3.0)
