@@ -34,8 +34,9 @@ import numpy as np  # noqa: E402
 
 from common import codec  # noqa: E402
 from common import messages as m  # noqa: E402
+from common.service import load_service_config  # noqa: E402
 from services.perception import synthetic as syn  # noqa: E402
-from services.perception.config import DEFAULT_MODEL, CropConfig, NetConfig, PerceptionConfig  # noqa: E402
+from services.perception.config import DEFAULT_MODEL, NetConfig, PerceptionConfig  # noqa: E402
 from services.perception.pipeline import Extractor  # noqa: E402
 from services.perception.segment import DepthSegmenter, NetSegmenter, UnionSegmenter, make_segmenter  # noqa: E402
 
@@ -132,6 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (the service's net.threads)")
     ap.add_argument("--skip-resnet50", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="perception config override for the segmenters built from the config (the depth fallback "
+                         "and the service default), e.g. depth_seg.forearm_elbow_radius_m=0.07")
     ap.add_argument("--union", nargs="*", default=[], metavar="FINGER,PALM",
                     help="also score the light net OR'd with skeleton capsules of these radii (m), e.g. 0.025,0.045")
     args = ap.parse_args(argv)
@@ -150,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     speed_frames = {"360p": synthetic_frames(640, 360, 4, seed=200) if args.recording is None else qual_frames[:8],
                     # 720p from the synthetic renderer in both cases (a 720p sim recording can be passed as --recording)
                     "720p": synthetic_frames(1280, 720, 4, seed=300)}
-    crop = CropConfig()
+    base = load_service_config(PerceptionConfig, None, args.set)
+    crop = base.crop
     robot_distance = None
     if any(f[3] is not None for f in qual_frames):
         from common.robot.collision import SphereModel
@@ -158,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
 
         robot_distance = sphere_robot_distance(SphereModel().spheres)
     tmp = Path(tempfile.mkdtemp(prefix="bench_perception_"))
-    segmenters = {"depth_fallback": (DepthSegmenter(), True)}
+    segmenters = {"depth_fallback": (make_segmenter(base.model_copy(update={"segmenter": "depth"})), True)}
     for arch, path in (("light", args.light), ("fpn_resnet50", args.resnet50)):
         if arch == "fpn_resnet50" and args.skip_resnet50:
             continue
@@ -169,15 +174,17 @@ def main(argv: list[str] | None = None) -> int:
         segmenters[arch] = (NetSegmenter(path, "cpu", threads=args.threads), trained)
         if arch == "light":  # the service's default: the net's mask, gated, OR the skeleton capsules
             nc = NetConfig()
-            segmenters["light+skeleton"] = (make_segmenter(PerceptionConfig(net=NetConfig(checkpoint=path, device="cpu",
-                                                                                        threads=args.threads))), trained)
+            net_cfg = base.net.model_copy(update={"checkpoint": path, "device": "cpu", "threads": args.threads})
+            segmenters["light+skeleton"] = (make_segmenter(base.model_copy(update={"segmenter": "net", "net": net_cfg})),
+                                            trained)
             segmenters["light+skeleton(ungated)"] = (UnionSegmenter(segmenters[arch][0], DepthSegmenter(
                 nc.union_finger_radius_m, nc.union_palm_radius_m)), trained)
             for radii in args.union:  # candidate radii for the service's union (config net.union_*)
                 f, p = (float(x) for x in radii.split(","))
                 segmenters[f"light+skeleton({f:g},{p:g})"] = (UnionSegmenter(segmenters[arch][0], DepthSegmenter(f, p)),
                                                            trained)
-    out: dict = {"source": source, "threads": args.threads, "cpu_count": os.cpu_count(), "segmenters": {}}
+    out: dict = {"source": source, "threads": args.threads, "cpu_count": os.cpu_count(), "overrides": args.set,
+                 "segmenters": {}}
     for name, (seg, trained) in segmenters.items():
         ex = Extractor(seg, crop, robot_distance=robot_distance)
         row: dict = {"trained": trained}

@@ -102,7 +102,7 @@ class GraspLineConfig(_Cfg):
     step_m: float = Field(default=0.01, gt=0, description="spacing (m) of the IK'd points on the line")
     speed_scale: float = Field(default=0.25, gt=0, le=1.0, description="nominal joint speed on the line, fraction of the scaled velocity limit")
     close_width: float = Field(default=0.0, ge=0, le=0.08, description="grasp target width (m)")
-    close_force: float = Field(default=40.0, ge=0, le=140.0, description="grasp force (N)")
+    close_force: float = Field(default=40.0, ge=0, le=140.0, description="grasp force (N); 70 (the Franka Hand's continuous force, and the limit of the grasp physics test) was tried on 23 Dec: household 18 -> 21 of 26 on seed 0, but systematic 23 -> 19 of 30, three cereal-box pinches on the box's end edge squeezed out")
     close_speed: float = Field(default=0.2, gt=0, le=0.2, description="finger speed (m/s); the Franka Hand's fastest, because HandoverSim's giver lets go 0.1 s after the object first touches the robot, closed or not")
     close_timeout_s: float = Field(default=1.5, gt=0, description="time allowed for the fingers to close before retreating anyway")
     settle_s: float = Field(default=0.3, ge=0, description="finger width must stay still this long to count as closed")

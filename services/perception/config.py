@@ -135,6 +135,8 @@ class DepthSegConfig(BaseModel):
         default=0.05, gt=0.0, description="the forearm cone's radius at the wrist (the sim's sleeved forearm: 4 cm)")
     forearm_radius_m: float = Field(
         default=0.12, gt=0.0, description="its radius forearm_m back: the extrapolated axis wobbles with tracker noise")
+    forearm_elbow_radius_m: float = Field(
+        default=0.06, ge=0.0, description="where the tracker gives the elbow, the cone runs along wrist-to-elbow and widens only to this (0 = ignore the elbow; held-out set, 23 Dec: 0.05-0.09 all better than the extrapolated cone, 0.06 gives the fewest hand points called object)")
 
 
 class MatchConfig(BaseModel):

@@ -76,11 +76,13 @@ def skeleton_distance(points: np.ndarray, kp: dict[str, np.ndarray]) -> tuple[np
 
 
 def in_forearm(points: np.ndarray, kp: dict[str, np.ndarray], length_m: float, wrist_radius_m: float,
-               far_radius_m: float) -> np.ndarray:
+               far_radius_m: float, elbow_radius_m: float | None = None) -> np.ndarray:
     """(...,) bool: points inside the forearm, a truncated cone from the wrist back along the
     palm-to-wrist axis for ``length_m``, its radius growing from ``wrist_radius_m`` to
-    ``far_radius_m`` (the tracker gives no elbow: the axis is extrapolated from two noisy
-    keypoints, so its error grows with the distance from the wrist).
+    ``far_radius_m`` (the axis is extrapolated from two noisy keypoints 6 cm apart, so its error
+    grows with the distance from the wrist). Where the tracker gives the elbow (at least 10 cm
+    behind the wrist) and ``elbow_radius_m`` is set, the axis runs from the wrist to the elbow
+    instead, known to a few degrees, and the cone widens only to ``elbow_radius_m``.
 
     The cone is cut flat at the wrist, with no rounded cap: the object is held in front of the
     wrist, and a ball there as wide as a sleeve took a third of a cereal box's points (seen in
@@ -90,6 +92,10 @@ def in_forearm(points: np.ndarray, kp: dict[str, np.ndarray], length_m: float, w
         return out
     w = np.asarray(kp["wrist"], np.float32)
     axis = w - np.asarray(kp["palm"], np.float32)
+    if elbow_radius_m is not None and "elbow" in kp:
+        along = np.asarray(kp["elbow"], np.float32) - w
+        if float(np.linalg.norm(along)) >= 0.10:
+            axis, far_radius_m = along, elbow_radius_m
     n = float(np.linalg.norm(axis))
     if n < 1e-6:
         return out
@@ -108,17 +114,20 @@ class DepthSegmenter(Segmenter):
     name = "depth"
 
     def __init__(self, finger_radius_m: float = 0.045, palm_radius_m: float = 0.06, forearm_m: float = 0.25,
-                 forearm_wrist_radius_m: float = 0.05, forearm_radius_m: float = 0.12) -> None:
+                 forearm_wrist_radius_m: float = 0.05, forearm_radius_m: float = 0.12,
+                 forearm_elbow_radius_m: float | None = None) -> None:
         self.finger_radius_m = finger_radius_m
         self.palm_radius_m = palm_radius_m
         self.forearm_m = forearm_m
         self.forearm_wrist_radius_m = forearm_wrist_radius_m
         self.forearm_radius_m = forearm_radius_m
+        self.forearm_elbow_radius_m = forearm_elbow_radius_m
 
     def mask(self, inp: SegInput) -> np.ndarray:
         rows, cols, pts = _valid_points(inp)
         d_palm, d_seg = skeleton_distance(pts, inp.keypoints)
-        arm = in_forearm(pts, inp.keypoints, self.forearm_m, self.forearm_wrist_radius_m, self.forearm_radius_m)
+        arm = in_forearm(pts, inp.keypoints, self.forearm_m, self.forearm_wrist_radius_m, self.forearm_radius_m,
+                         self.forearm_elbow_radius_m)
         out = np.zeros(inp.depth_m.shape, dtype=bool)
         out[rows, cols] = (d_palm <= self.palm_radius_m) | (d_seg <= self.finger_radius_m) | arm
         return out
@@ -212,8 +221,9 @@ def make_segmenter(cfg) -> Segmenter:
     if kind == "auto":
         kind = "net" if Path(cfg.net.checkpoint).is_file() else "depth"
     d = cfg.depth_seg
+    elbow_r = d.forearm_elbow_radius_m or None
     depth = DepthSegmenter(d.finger_radius_m, d.palm_radius_m, d.forearm_m, d.forearm_wrist_radius_m,
-                           d.forearm_radius_m)
+                           d.forearm_radius_m, elbow_r)
     if kind == "net":
         net = NetSegmenter(cfg.net.checkpoint, cfg.net.device, cfg.net.threshold, cfg.net.threads)
         if not cfg.net.union_skeleton:
@@ -222,9 +232,10 @@ def make_segmenter(cfg) -> Segmenter:
         gate = None
         if n.gate_radius_m > 0:
             gate = DepthSegmenter(n.gate_radius_m, n.gate_radius_m, d.forearm_m,
-                                  d.forearm_wrist_radius_m + n.gate_arm_margin_m, d.forearm_radius_m + n.gate_arm_margin_m)
+                                  d.forearm_wrist_radius_m + n.gate_arm_margin_m, d.forearm_radius_m + n.gate_arm_margin_m,
+                                  None if elbow_r is None else elbow_r + n.gate_arm_margin_m)
         return UnionSegmenter(net, DepthSegmenter(n.union_finger_radius_m, n.union_palm_radius_m,
-                                                  d.forearm_m, d.forearm_wrist_radius_m, d.forearm_radius_m), gate)
+                                                  d.forearm_m, d.forearm_wrist_radius_m, d.forearm_radius_m, elbow_r), gate)
     if kind == "depth":
         return depth
     if kind == "color":

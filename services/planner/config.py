@@ -78,6 +78,7 @@ class TaskConfig(_Section):
     turn_elbow_angle_deg: float = Field(12.0, ge=0, description="the same test on the direction from the tracked elbow to the palm, where the body tracker gives the elbow (a 31 cm baseline against the wrist's 8 cm: 2-3 degrees of noise per frame in the sim against 15-20; ours: the wrist test fired 0.8 s into a 1 s turn, 20 ms before the sleeve met the gripper; 0 = off)")
     turn_elbow_recent_s: float = Field(0.2, gt=0, description="... its recent average (3 frames at 15 Hz)")
     hand_lost_s: float = Field(0.5, ge=0, description="hand unseen this long: the task goes back to waiting")
+    vision_lost_home_s: float = Field(3.0, ge=0, description="vision (clouds or grasps) stale this long while no object is held: go home instead of holding (ours: the arm stopped in front of the camera, perception's crop held no depth, and the robot held there for 26 s; 0 = hold for as long as vision is stale)")
     present_reach_m: float = Field(0.9, gt=0, description="a still palm farther than this from the robot's base is not presenting (ours: the giver's hand at rest before the reach is still too)")
     at_standoff_pos_m: float = Field(0.02, gt=0, description="standoff reached within this distance ...")
     at_standoff_rot_rad: float = Field(0.15, gt=0, description="... and this angle: start the grasp")

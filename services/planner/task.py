@@ -33,10 +33,15 @@ Choices written down here (the paper is silent on them):
   over ``turn_elbow_recent_s`` (its baseline is four times the wrist's), and either detector
   holds the approach off.
 - Stale or future-stamped vision inputs (clouds, grasps) never start or continue an approach or
-  a grasp: the robot holds where it is (`Pause`) for as long as vision stays stale (a dead
-  camera or perception process says nothing about where the hand is), and goes home once fresh
-  vision shows no hand for ``hand_lost_s``. A stale
-  robot state holds the arm (`HoldStale`) whatever else is true.
+  a grasp: the robot holds where it is (`Pause`) while vision is stale (a dead camera or
+  perception process says nothing about where the hand is), and goes home once fresh vision
+  shows no hand for ``hand_lost_s``. Vision stale for ``vision_lost_home_s`` (3 s) while the
+  robot holds no object sends it home (`VisionLost`): the arm itself may be what hides the
+  hand from the camera (seen: the arm stopped in front of the camera on its way to a cereal
+  box at 45 degrees, perception published nothing since its crop held no depth, and the
+  robot paused there for the last 26 s of the episode); home is back towards the robot's base,
+  away from where the hand was. A stale robot state holds the arm (`HoldStale`) whatever else
+  is true.
 - A grasp that closes on nothing (gripper width under ``empty_width_m`` and no grasp flag)
   opens, backs off to the standoff it came from (`Recover`) and then tries again; each grasp
   started counts one attempt (the paper reports 1.0 to 2.0 per object).
@@ -79,6 +84,7 @@ class TaskParams:
     turn_elbow_angle_deg: float = 12.0
     turn_elbow_recent_s: float = 0.2
     hand_lost_s: float = 0.5
+    vision_lost_home_s: float = 3.0
     present_reach_m: float = 0.9
     at_standoff_pos_m: float = 0.02
     at_standoff_rot_rad: float = 0.15
@@ -129,6 +135,7 @@ class World:
 
     robot_fresh: bool = False
     vision_fresh: bool = False
+    vision_lost: bool = False  # stale for vision_lost_home_s
     hand_present: bool = False
     presented: bool = False
     turning: bool = False
@@ -208,6 +215,14 @@ class Pause(Action):
     eff = {}
     intent = Intent("hold", None, "keep")
     reason = "vision inputs stale or stamped in the future: not approaching"
+
+
+class VisionLost(Action):
+    name = "vision_lost"
+    pre = ({"vision_fresh": False, "vision_lost": True, "holding": False},)
+    eff = {"at_home": True}
+    intent = Intent("home", None, "open")
+    reason = "vision stale for vision_lost_home_s: going home (the arm may hide the hand from the camera)"
 
 
 class TrackObject(Action):
@@ -330,7 +345,7 @@ class HoldStale(Action):
 # In the order of the task (the paper's figure: wait, approach, grasp, drop); `TaskModel` checks
 # them from the end. HoldStale is last so that it wins whenever the robot state is stale.
 ACTIONS: tuple[type[Action], ...] = (
-    WaitHome, Pause, TrackObject, Approach, HoldOff, Recover, Grasp, Retreat, Drop, Release, Done, HoldStale,
+    WaitHome, Pause, VisionLost, TrackObject, Approach, HoldOff, Recover, Grasp, Retreat, Drop, Release, Done, HoldStale,
 )
 
 
@@ -351,6 +366,7 @@ class Memory:
     presented: bool = False
     hand_last_seen_ns: int | None = None
     hand_present: bool = False  # as last judged on fresh vision
+    vision_stale_since_ns: int | None = None
     drop_arrived_ns: int | None = None
     delivered: bool = False
     # Once back at the retreat pose with the object, it stays "retreated" while the object is
@@ -421,15 +437,21 @@ class TaskModel:
                 self.turn.update(obs.palm_stamp_ns or now, obs.palm_axis)
             if obs.elbow_axis is not None:
                 self.turn_elbow.update(obs.palm_stamp_ns or now, obs.elbow_axis)
+        vision_lost = False
         if obs.vision_fresh:
             hand_present = mem.hand_last_seen_ns is not None and now - mem.hand_last_seen_ns <= p.hand_lost_s * 1e9
             mem.hand_present = hand_present
+            mem.vision_stale_since_ns = None
         else:
             # Vision itself is gone (stale or future-stamped: a camera or perception process
             # died, a link is down): nothing says the hand left, so the robot keeps holding where
-            # it is (Pause) rather than swing home past the person; it goes home only when fresh
-            # vision shows no hand for hand_lost_s.
+            # it is (Pause) rather than swing home past the person; it goes home when fresh
+            # vision shows no hand for hand_lost_s, or (VisionLost) when vision stays gone for
+            # vision_lost_home_s, since the arm may be what hides the hand.
             hand_present = mem.hand_present
+            if mem.vision_stale_since_ns is None:
+                mem.vision_stale_since_ns = now
+            vision_lost = p.vision_lost_home_s > 0 and now - mem.vision_stale_since_ns >= p.vision_lost_home_s * 1e9
         if not hand_present:
             mem.presented = False
             self.still.reset()
@@ -484,6 +506,7 @@ class TaskModel:
         return World(
             robot_fresh=obs.robot_fresh,
             vision_fresh=obs.vision_fresh,
+            vision_lost=vision_lost,
             hand_present=hand_present,
             presented=mem.presented,
             turning=self.turn.turning(obs.palm_stamp_ns or now) or self.turn_elbow.turning(obs.palm_stamp_ns or now),

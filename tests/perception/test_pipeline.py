@@ -263,6 +263,25 @@ def test_the_forearm_cone_starts_flat_at_the_wrist_and_widens_back_along_the_arm
     assert not in_forearm(pts, {"palm": kp["palm"]}, 0.25, 0.05, 0.09).any()
 
 
+def test_with_a_tracked_elbow_the_forearm_cone_follows_the_elbow_and_stays_narrow():
+    from services.perception.segment import in_forearm
+
+    # the wrist-palm line says -x; the elbow says the forearm bends down 30 degrees behind the wrist
+    kp = {"palm": np.array([0.06, 0.0, 0.5]), "wrist": np.array([0.0, 0.0, 0.5]),
+          "elbow": np.array([-0.26 * np.cos(np.radians(30)), 0.0, 0.5 - 0.26 * np.sin(np.radians(30))])}
+    down = (kp["elbow"] - kp["wrist"]) / 0.26
+    pts = np.array([
+        kp["wrist"] + 0.2 * down + [0.0, 0.05, 0.0],  # on the elbow's line, 5 cm off: inside
+        [-0.20, 0.0, 0.5],                             # on the wrist-palm line's extension: 10 cm off the arm
+        kp["wrist"] + 0.2 * down + [0.0, 0.09, 0.0],  # 9 cm off the elbow's line: the cone is 6.6 cm there
+    ])
+    assert in_forearm(pts, kp, 0.25, 0.05, 0.12, elbow_radius_m=0.07).tolist() == [True, False, False]
+    # without elbow_radius_m, or with an elbow too near the wrist, the wrist-palm cone as before
+    assert in_forearm(pts, kp, 0.25, 0.05, 0.12).tolist()[:2] == [False, True]
+    near = dict(kp, elbow=kp["wrist"] + 0.05 * down)
+    assert in_forearm(pts, near, 0.25, 0.05, 0.12, elbow_radius_m=0.07).tolist()[:2] == [False, True]
+
+
 def test_the_gate_keeps_a_net_calling_everything_hand_from_taking_the_far_object():
     from services.perception.segment import UnionSegmenter
 

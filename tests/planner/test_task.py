@@ -30,6 +30,8 @@ CASES = [
     ("hold_off", dict(hand_present=True, presented=True, has_grasp=True, turning=True)),
     ("grasp", dict(grasp_active=True, hand_present=True, presented=True, turning=True)),  # open loop: no hold-off
     ("pause", dict(hand_present=True, presented=True, has_grasp=True, vision_fresh=False)),
+    ("vision_lost", dict(hand_present=True, presented=True, has_grasp=True, vision_fresh=False, vision_lost=True)),
+    ("retreat", dict(holding=True, gripper_open=False, vision_fresh=False, vision_lost=True)),
     ("hold_stale", dict(robot_fresh=False, hand_present=True, presented=True, has_grasp=True)),
     ("hold_stale", dict(robot_fresh=False, holding=True, retreated=True)),
 ]
@@ -129,6 +131,31 @@ def test_approach_starts_once_still_and_stale_inputs_stop_it():
     # the hand again: the object must be presented (still) again before approaching
     assert s.tick(hand_visible=True).action == "wait_home"
     s.run_until("approach")
+
+
+def test_vision_stale_for_long_sends_the_arm_home_unless_it_holds_the_object():
+    """The arm can hide the hand from the camera: perception then publishes nothing, and a
+    robot that held until vision came back would never move again."""
+    s = Sim(vision_lost_home_s=3.0)
+    s.run_until("approach")
+    for _ in range(44):  # 2.9 s: still holding where it is
+        assert s.tick(vision_fresh=False).action == "pause"
+    d = s.run_until("vision_lost", n=3, vision_fresh=False)
+    assert d.intent == Intent("home", None, "open")
+    # vision back, the hand still there and presented: the approach takes up again
+    assert s.run_until("approach", vision_fresh=True).intent.target == "standoff"
+    # and the rule off: it holds
+    s = Sim(vision_lost_home_s=0.0)
+    s.run_until("approach")
+    for _ in range(100):
+        assert s.tick(vision_fresh=False).action == "pause"
+    # holding the object, stale vision changes nothing: the retreat and the drop need no vision
+    s = Sim(vision_lost_home_s=3.0)
+    s.run_until("approach")
+    s.tick(standoff_pos_err_m=0.01, standoff_rot_err_rad=0.05)
+    s.tick(gripper_width_m=0.03, grasped=True)
+    for _ in range(60):
+        assert s.tick(vision_fresh=False, gripper_width_m=0.03, grasped=True).action != "vision_lost"
 
 
 def test_failed_grasp_opens_backs_off_and_retries_counting_attempts():
