@@ -509,14 +509,16 @@ def test_the_givers_palm_is_a_sphere_of_points_about_the_palm_keypoint(planner):
 
     c = scene.clouds(T0)
     centre = np.asarray(c.palm.position)
-    pts = palm_points(pose_to_matrix(c.palm), 0.04)
-    np.testing.assert_allclose(np.linalg.norm(pts - centre, axis=1), 0.04, atol=1e-5)
-    assert np.all(np.abs(pts.mean(axis=0) - centre) < 0.005)  # spread all round
     cfg = planner.config
+    r = cfg.palm_radius_m
+    assert r > 0
+    pts = palm_points(pose_to_matrix(c.palm), r)
+    np.testing.assert_allclose(np.linalg.norm(pts - centre, axis=1), r, atol=1e-5)
+    assert np.all(np.abs(pts.mean(axis=0) - centre) < 0.005)  # spread all round
     with_palm = giver_arm_points(c, cfg)
     without = giver_arm_points(c, cfg.model_copy(update={"palm_radius_m": 0.0}))
     assert len(with_palm) == len(without) + len(pts)
-    near = np.linalg.norm(with_palm - centre, axis=1) < 0.041
+    near = np.linalg.norm(with_palm - centre, axis=1) < r + 0.001
     assert near.sum() >= len(pts)
 
 
