@@ -63,7 +63,7 @@ def elbow_direction(clouds: m.HandObjectClouds, min_baseline_m: float = 0.12) ->
 
 def forearm_frame(clouds: m.HandObjectClouds) -> np.ndarray:
     """(4, 4) the palm pose with its x along the forearm: `elbow_direction` where there is one,
-    else the palm frame's own x (wrist to palm: the same line, from keypoints 8 cm apart). The y
+    else the palm frame's own x (wrist to palm: the same line, from keypoints 6 cm apart). The y
     and z axes are made orthogonal to that x; `forearm_points` and the turn detector use x only."""
     T = pose_to_matrix(clouds.palm)
     x = elbow_direction(clouds)
@@ -82,8 +82,8 @@ def giver_arm_points(clouds: m.HandObjectClouds, cfg: PlannerConfig,
                      earlier: list[np.ndarray] | tuple = ()) -> np.ndarray:
     """The giver's unseen parts: the palm sphere (`palm_points`, when ``palm_radius_m`` > 0), and
     the forearm cylinders (`forearm_points`) behind this frame's palm (along `forearm_frame`) and
-    behind each of the ``earlier`` such frames (4, 4) whose forearm direction differs by ``forearm_history_deg`` from
-    the ones already taken (when ``forearm_radius_m`` > 0)."""
+    behind each of the ``earlier`` such frames (4, 4) whose forearm direction differs by
+    ``forearm_history_deg`` from the ones already taken (when ``forearm_radius_m`` > 0)."""
     palm_T = forearm_frame(clouds)
     palm = palm_points(palm_T, cfg.palm_radius_m) if cfg.palm_radius_m > 0 else np.zeros((0, 3), np.float32)
     if cfg.forearm_radius_m <= 0:

@@ -410,9 +410,12 @@ class TaskModel:
     def reset(self) -> None:
         """A new episode: forget attempts, latches and the palm history."""
         self.mem = Memory()
-        self.still.reset()
-        self.turn.reset()
-        self.turn_elbow.reset()
+        self._forget_motion()
+
+    def _forget_motion(self) -> None:
+        """The palm's and forearm's histories go (a new episode, or the hand lost)."""
+        for detector in (self.still, self.turn, self.turn_elbow):
+            detector.reset()
 
     def choose(self, w: World) -> Action:
         for action in reversed(self.actions):
@@ -454,8 +457,7 @@ class TaskModel:
             vision_lost = p.vision_lost_home_s > 0 and now - mem.vision_stale_since_ns >= p.vision_lost_home_s * 1e9
         if not hand_present:
             mem.presented = False
-            self.still.reset()
-            self.turn.reset()
+            self._forget_motion()
 
         # the gripper's grasp flag decides: a letter or a card held between the pads reads under
         # empty_width_m (seen: a spoon held at 1.6 mm let go as "closed on nothing")

@@ -338,6 +338,10 @@ def test_the_robot_holds_off_when_the_elbow_line_turns():
         if d.action == "hold_off":
             break
     assert d.action == "hold_off"
+    # the hand lost: both lines' histories go with it, so no old direction counts afterwards
+    s.tick(hand_visible=False, elbow_axis=tuple(_axis(90)))
+    s.run_until("wait_home", hand_visible=False)
+    assert s.model.turn_elbow.angle_rad is None and s.model.turn.angle_rad is None
     # the elbow test off: the same turn changes nothing
     s = Sim(turn_elbow_angle_deg=0.0)
     s.run_until("approach", palm_axis=tuple(_axis(0)), elbow_axis=tuple(_axis(0)))
