@@ -99,6 +99,9 @@ _FINGERS = {
 }
 _THUMB = ((-0.020, -0.036, -0.014), (0.045, 0.032, 0.026), (0.0120, 0.0105, 0.0092))
 _PALM_HALF = (0.05, 0.0425, 0.015)
+# How much of an object held in the side grip stands clear above the fist (the thumb's edge of
+# the palm): a Franka finger is 5.4 cm long, and the robot keeps 1.5 cm and more off the hand.
+SIDE_CLEAR_M = 0.08
 _FOREARM_LEN, _FOREARM_R_WRIST, _FOREARM_R_ELBOW = 0.26, 0.028, 0.038
 
 
@@ -263,8 +266,12 @@ def object_grip_pose(grip: str, obj: ObjectSpec, params: HandParams) -> np.ndarr
         if grip == "end" and ext_palm[0] > 0.1 * s and depth < 0.02 * s:
             x = 0.06 * s    # a wide sheet: centred on the fist rather than along the forearm
         if grip == "side":
-            # Held below its middle (palm -y is up), so the top stands clear of the thumb.
-            p = np.array([x, -0.15 * ext_palm[1], depth / 2 + 0.001])
+            # Held below its middle (palm -y is up), so the top stands clear of the thumb; a short
+            # object (the mayo bottle) is held by its lower end so that SIDE_CLEAR_M of it stands
+            # above the fist for the receiver, as a person offering a bottle does (the paper asks
+            # only that the giver hold the object "in a way that is graspable by the robot").
+            y = min(-0.15 * ext_palm[1], -_PALM_HALF[1] * s - SIDE_CLEAR_M + ext_palm[1] / 2)
+            p = np.array([x, y, depth / 2 + 0.001])
         else:
             # The fist holds the last 35 % (at most a hand's width) of the object's -x end; the
             # rest leaves it on the thumb side.

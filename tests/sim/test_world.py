@@ -85,6 +85,18 @@ def test_oracle_handover_succeeds():
     assert 0.5 < end.time_to_handover_s < 20.0
 
 
+@pytest.mark.parametrize("scenario", ["systematic_mayo_bottle_90", "systematic_mayo_bottle_flat"])
+def test_the_giver_holds_the_short_bottle_so_the_truth_oracle_can_take_it(scenario):
+    """The paper's one condition on the giver: hold the object "in a way that is graspable by the
+    robot". The side grip held the 13 cm bottle round its middle, leaving only the cap clear of
+    the fist, and the ground-truth oracle timed out at every orientation."""
+    w = World(load_scenario(scenario), 0)
+    end, oracle = run_episode(w, max_s=30.0)
+    assert end is not None, oracle.phase
+    assert end.success, (end, oracle.phase)
+    assert "hand_contact" not in end.flags
+
+
 def test_jab_at_the_hand_is_a_hand_contact():
     w = World(load_scenario("systematic_cereal_box_flat"), 0)
     w.step_to(3.0)
