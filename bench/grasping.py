@@ -152,11 +152,15 @@ class Scene:
         return self.phys.test_many(grasps, object_pose=self.pose)
 
 
+# `--set` overrides of the grasping config (GraspingConfig fields), applied to every method
+OVERRIDES: dict = {}
+
+
 def _cfg(method: str, device: str = "cpu", **kw) -> GraspingConfig:
     sampler, evaluator = {"analytic": ("analytic", "analytic"), "graspnet": ("graspnet", "graspnet"),
                           "graspnet_analytic": ("analytic", "graspnet"),
                           "graspnet_full": ("analytic", "graspnet_full")}[method]
-    return GraspingConfig(sampler=sampler, evaluator=evaluator, device=device, **kw)
+    return GraspingConfig(**dict(OVERRIDES, sampler=sampler, evaluator=evaluator, device=device, **kw))
 
 
 def run_method(scenes: list[Scene], method: str, frames: int = 6) -> dict:
@@ -284,7 +288,14 @@ def main(argv=None) -> int:
     ap.add_argument("--scene", choices=sorted(SCENES), default="crop",
                     help="crop: the service's input (20 cm crop about a palm on the far side); window: the scene before 22 Dec")
     ap.add_argument("--rates-only", action="store_true", help="only hz_200* and p50_ms (first object)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="grasping config override for every method, e.g. narrow_preference=0.3")
     args = ap.parse_args(argv)
+    if args.set:
+        from common.service import load_service_config
+
+        base = load_service_config(GraspingConfig, None, args.set)
+        OVERRIDES.update({k: getattr(base, k) for k in base.model_fields_set})
     import torch
 
     torch.set_num_threads(1)
@@ -298,7 +309,8 @@ def main(argv=None) -> int:
     scenes = [Scene(n, rng, args.scene) for n in names]
     skipped = [s.name for s in scenes if not s.ok]
     scenes = [s for s in scenes if s.ok]
-    out: dict = {"scene": args.scene, "objects": len(scenes), "skipped_objects": skipped, "default": DEFAULT}
+    out: dict = {"scene": args.scene, "objects": len(scenes), "skipped_objects": skipped, "default": DEFAULT,
+                 "overrides": args.set}
     have_gn = graspnet.DEFAULT_CHECKPOINT.is_file() and not args.no_graspnet
     methods = ["analytic"] + (["graspnet", "graspnet_analytic"] if have_gn else [])
     by = {}

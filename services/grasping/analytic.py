@@ -152,6 +152,10 @@ class AnalyticParams:
     # slopes back by 16 degrees with the axis between the pads (`tol` is above that).
     expel_deg_tol: float = 22.0
     expel_deg_full: float = 38.0
+    # Score times (1 - narrow_preference * width / the opening): of two pinches that hold, the
+    # narrower across the pads (an 8 mm phone across its thickness rather than its 7 cm width, a
+    # bowl's wall rather than a chord of its rim). 0 = off.
+    narrow_preference: float = 0.0
     expel_floor: float = 0.3
     # Under this width the ends' normals are noise (PCA on a 2 mm-noisy strip of a spoon's or a
     # fork's handle points anywhere; with the slope test on, the spoon's top-10 fell 0.8 -> 0.2)
@@ -586,6 +590,8 @@ def score(frame: Frame, poses: np.ndarray, params: AnalyticParams) -> tuple[np.n
         s = s * turn_factor(turn_gain(frame, poses, params, g.local), params)
     if params.expel_deg_full:
         s = s * expel_factor(g.expel, params)
+    if params.narrow_preference:
+        s = s * (1.0 - params.narrow_preference * np.clip(g.width / gr.MAX_WIDTH, 0.0, 1.0))
     ok = (~g.collide) & (g.n_in >= params.min_points_in_region) & (need < gr.MAX_WIDTH - 0.004)
     return np.where(ok, s, 0.0), np.clip(g.width, 0.0, gr.MAX_WIDTH)
 

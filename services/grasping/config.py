@@ -55,6 +55,10 @@ class GraspingConfig(ServiceConfig):
         description="seen object points tolerated inside the open gripper itself (no margin) or its approach "
                     "(0: none; depth-noise strays reach the margin, where two are tolerated, not the palm; "
                     "tolerating two there let the palm close on a thin blade's edge; null = only the margin's)")
+    narrow_preference: float = Field(
+        default=0.0, ge=0.0, le=1.0,
+        description="analytic score times (1 - this x closing width / the 8 cm opening): of two pinches, the "
+                    "narrower across the pads (0 = off)")
     camera_position: tuple[float, float, float] | None = Field(
         default=(0.30, -0.85, 0.50),
         description="camera position in base (the sim's by default): orients normals and mirrors the visible "

@@ -204,7 +204,8 @@ def pipeline_from_config(cfg) -> GraspPipeline:
     """The pipeline a `GraspingConfig` asks for (sampler, evaluator, checkpoint, device)."""
     a_params = analytic.AnalyticParams(max_object_points=cfg.max_object_points, hand_margin=cfg.hand_margin,
                                        viewpoint=cfg.camera_position,
-                                       object_core_tolerance=cfg.object_core_tolerance)
+                                       object_core_tolerance=cfg.object_core_tolerance,
+                                       narrow_preference=cfg.narrow_preference)
     params = PipelineParams(
         refine=RefineParams(n_grasps=cfg.n_grasps, perturb_m=cfg.perturb_m, min_score=cfg.min_score,
                             resample_below=cfg.resample_below, resample_min=cfg.resample_min,

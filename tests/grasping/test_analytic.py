@@ -439,3 +439,21 @@ def test_one_seen_point_in_the_open_gripper_blocks_a_grasp_but_one_guessed_point
                                frame.back_measured)
         s1, _ = analytic.score(extra, T[None], P)
         assert (s1[0] > 0) == kept, (seen, s1)
+
+
+def test_narrow_preference_scales_a_pinch_by_its_width_and_is_off_by_default(rng):
+    # the toothpaste tube again: pinched across its 2.5 cm depth and across its 4.5 cm width
+    half = np.array([0.0125, 0.0225, 0.07])
+    pts = _full_box(OBJ, half, 400, rng)
+    frame = analytic.Frame(points=pts, normals=np.zeros_like(pts), hand=np.zeros((0, 3)), centroid=OBJ,
+                           preferred_approach=np.array([1.0, 0.0, 0.0]), raw=pts, observed=np.ones(len(pts), bool))
+    top = OBJ + [0.0, 0.0, 0.05]  # from above, the pads 2 cm below the tube's top
+    poses = np.stack([_pinch(top, [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]), _pinch(top, [0.0, 0.0, -1.0], [0.0, 1.0, 0.0])])
+    assert P.narrow_preference == 0.0
+    s0, w = analytic.score(frame, poses, P)
+    assert w[0] == pytest.approx(0.025, abs=0.003) and w[1] == pytest.approx(0.045, abs=0.003)
+    k = 0.5
+    s1, _ = analytic.score(frame, poses, analytic.AnalyticParams(viewpoint=P.viewpoint, narrow_preference=k))
+    assert (s0 > 0).all()
+    np.testing.assert_allclose(s1, s0 * (1.0 - k * np.clip(w / gr.MAX_WIDTH, 0, 1)))
+    assert s1[1] / s1[0] < s0[1] / s0[0]  # the wider pinch loses ground
