@@ -120,7 +120,8 @@ class Planner:
         self.checker.forget()
         self.prev_standoff: np.ndarray | None = None
         self.prev_key: tuple[int, bool] | None = None
-        self._tracks: dict[int, tuple[np.ndarray, float, int, np.ndarray]] = {}  # pose, score, seen, palm then
+        # pose, score, seen, palm then, width then
+        self._tracks: dict[int, tuple[np.ndarray, float, int, np.ndarray, float]] = {}
         self.selection: Selection | None = None
         self.latched: Latched | None = None
         self._last_status: tuple | None = None
@@ -356,12 +357,16 @@ class Planner:
           each loss of the chosen id switched the robot to another grasp, 4-16 cm and 20-120
           degrees away, while the hand was still; the palm keypoint jitters by up to 3 cm about
           a still hand, and the task model's stillness test, a 1 s velocity fit, flickers too
-          often to gate this).
+          often to gate this). Not a choice whose last published width was 0: the latest cloud
+          put nothing between its pads, and the refinement dropped it for that (ours: such kept
+          choices were executed 0.3-6 s later in 15 of 178 recorded attempts, and 12 of those
+          failed, 6 of them drops; `dropped_empty_choice` in metrics/planner).
         """
         w, cfg = self.weights, self.config
         poses = np.array(grasps.poses, dtype=np.float64).reshape(-1, 4, 4)
         raw = np.asarray(grasps.scores, dtype=np.float64).reshape(-1)
         ids = np.asarray(grasps.ids, dtype=np.int64).reshape(-1)
+        widths = np.asarray(grasps.widths, dtype=np.float64).reshape(-1)
         scores = raw.copy()
         palm = np.asarray(clouds.palm.position, dtype=np.float64)
         tracks = {}
@@ -370,13 +375,18 @@ class Planner:
             if old is not None:
                 poses[r, :3, 3] = cfg.pose_memory * old[0][:3, 3] + (1.0 - cfg.pose_memory) * poses[r, :3, 3]
                 scores[r] = w.score_memory * old[1] + (1.0 - w.score_memory) * raw[r]
-            tracks[gid] = (poses[r], scores[r], now_ns, palm)
+            tracks[gid] = (poses[r], scores[r], now_ns, palm, float(widths[r]))
         chosen = None if self.prev_key is None else self.prev_key[0]
         if chosen is not None and chosen not in tracks and chosen in self._tracks:
-            old_pose, old_score, seen_ns, seen_palm = self._tracks[chosen]
+            old_pose, old_score, seen_ns, seen_palm, seen_width = self._tracks[chosen]
             still_there = cfg.keep_missing_palm_m > 0 and float(np.linalg.norm(palm - seen_palm)) <= cfg.keep_missing_palm_m
-            if now_ns - seen_ns <= cfg.keep_missing_s * 1e9 or still_there:
-                tracks[chosen] = (old_pose, old_score, seen_ns, seen_palm)
+            if seen_width <= 0.0:
+                # its last evaluation found nothing between the pads (the refinement keeps such a
+                # grasp a few clouds on its smoothed score, then drops it): it left the set for
+                # that, not because it fell out of the best 100
+                self.metrics.count("dropped_empty_choice")
+            elif now_ns - seen_ns <= cfg.keep_missing_s * 1e9 or still_there:
+                tracks[chosen] = (old_pose, old_score, seen_ns, seen_palm, seen_width)
                 poses = np.concatenate([poses, old_pose[None]])
                 scores = np.concatenate([scores, [old_score]])
                 ids = np.concatenate([ids, [chosen]])

@@ -334,6 +334,28 @@ def test_the_chosen_grasp_survives_a_gap_in_the_grasp_set(planner):
     assert out.selection.grasp_id in keep
 
 
+def test_a_chosen_grasp_last_seen_holding_nothing_is_not_kept(planner):
+    """The refinement keeps a grasp whose cloud no longer puts anything between the pads a few
+    clouds on its smoothed score (published width 0), then drops it; kept as a missing choice
+    it was executed 0.3-6 s later and failed in 12 of 15 attempts (6 drops)."""
+    out, t = run(planner, 3)
+    chosen = out.selection.grasp_id
+    keep = [i for i in range(3) if i != chosen]
+    widths = np.full(3, 0.05, np.float32)
+    widths[chosen] = 0.0
+    t1 = t + 66 * MS
+    gs = m.GraspSet(header=m.Header(stamp_ns=t1), poses=np.ascontiguousarray(scene.grasp_poses()),
+                    scores=np.full(3, 0.8, np.float32), ids=np.arange(3, dtype=np.int64), widths=widths)
+    planner.tick(t1, gs, scene.clouds(t1), scene.robot_state(t1, planner.q_home, planner.kin))
+    t2 = t1 + int(planner.config.keep_choice_s * 1e9) + 66 * MS
+    gs = m.GraspSet(header=m.Header(stamp_ns=t2), poses=np.ascontiguousarray(scene.grasp_poses()[keep]),
+                    scores=np.full(2, 0.8, np.float32), ids=np.array(keep, dtype=np.int64),
+                    widths=np.full(2, 0.05, np.float32))
+    out = planner.tick(t2, gs, scene.clouds(t2), scene.robot_state(t2, planner.q_home, planner.kin))
+    assert out.selection.grasp_id in keep  # the palm has not moved, yet the empty grasp is gone
+    assert planner.metrics.counters.get("dropped_empty_choice", 0) >= 1
+
+
 def test_the_prefilter_never_rejects_what_the_exact_checks_pass(shared_checker):
     """The checks that need no IK (gripper spheres at the standoff and along the grasp line,
     gripper and closing-region boxes at the grasp) only skip candidates the exact checks fail."""
