@@ -130,7 +130,7 @@ class AnalyticParams:
     box_agree: float = 0.50
     box_aligned_deg: float = 12.0
     box_wedge_deg: float = 30.0
-    box_wedge_floor: float = 0.2
+    box_wedge_floor: float = 0.05
     # Wedges on any object (`turn_gain`): a pinch holds where the object is at its narrowest
     # across the pads; where turning the closing axis about the approach by `turn_deg` would
     # close more than `turn_gain_tol` narrower, the pads sit across a corner or a diagonal and the
@@ -140,7 +140,7 @@ class AnalyticParams:
     turn_deg: tuple[float, ...] = (-25.0, 25.0)
     turn_gain_tol: float = 0.004
     turn_gain_full: float = 0.015
-    turn_floor: float = 0.2
+    turn_floor: float = 0.05
     # Pinches that squeeze the object out (`_Geometry.expel`): where the surface at the pads'
     # contacts slopes back toward the palm (the object is wider further out, as a cylinder
     # pinched on a chord in front of its axis), the squeeze pushes the object out along the
