@@ -281,8 +281,11 @@ class Grasp(Action):
         {"grasp_active": True, "vision_fresh": True, "robot_fresh": True},
         # once the object is held, stale vision no longer matters: finish the retreat
         {"grasp_active": True, "holding": True, "robot_fresh": True},
+        # the start: never while the giver turns the object (HoldOff keeps clear then; seen:
+        # the arm reached its standoff 0.06 s after the hold-off fired, went in and met the
+        # sleeve swinging up with the mayo bottle, twice in one run)
         {"at_standoff": True, "has_grasp": True, "hand_present": True, "presented": True,
-         "vision_fresh": True,
+         "vision_fresh": True, "turning": False,
          "robot_fresh": True, "gripper_open": True, "holding": False, "grasp_failed": False},
     )
     eff = {"holding": True, "retreated": True}

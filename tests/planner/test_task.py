@@ -29,6 +29,8 @@ CASES = [
     ("done", dict(delivered=True, hand_present=True, presented=True, has_grasp=True)),
     ("hold_off", dict(hand_present=True, presented=True, has_grasp=True, turning=True)),
     ("grasp", dict(grasp_active=True, hand_present=True, presented=True, turning=True)),  # open loop: no hold-off
+    # ...but a grasp does not start while the object turns, even at the standoff
+    ("hold_off", dict(hand_present=True, presented=True, has_grasp=True, at_standoff=True, turning=True)),
     ("pause", dict(hand_present=True, presented=True, has_grasp=True, vision_fresh=False)),
     ("vision_lost", dict(hand_present=True, presented=True, has_grasp=True, vision_fresh=False, vision_lost=True)),
     ("retreat", dict(holding=True, gripper_open=False, vision_fresh=False, vision_lost=True)),
