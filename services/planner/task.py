@@ -31,7 +31,8 @@ Choices written down here (the paper is silent on them):
   position says nothing here: it stays put while the arm turns about it. Where the tracker
   gives the elbow, the same test runs on the elbow-to-palm line too, at ``turn_elbow_angle_deg``
   over ``turn_elbow_recent_s`` (its baseline is four times the wrist's), and either detector
-  holds the approach off.
+  holds the approach off. A grasp does not start while turning either, even with the arm at
+  its standoff; one already started runs on (open loop, as the paper's).
 - Stale or future-stamped vision inputs (clouds, grasps) never start or continue an approach or
   a grasp: the robot holds where it is (`Pause`) while vision is stale (a dead camera or
   perception process says nothing about where the hand is), and goes home once fresh vision
