@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -55,6 +56,16 @@ log = logging.getLogger(__name__)
 # joint step of the paths handed to control (its safety layer refuses jumps over 0.5 rad)
 FOLLOW_PATH_STEP_RAD = 0.25
 HELD = "held"  # Selection.path_kind of a choice kept from an earlier tick, not checked on this one
+
+
+class _Track(NamedTuple):
+    """One grasp id as selection last saw it (`Planner._smoothed_set`)."""
+
+    pose: np.ndarray    # (4, 4), position low-passed
+    score: float        # low-passed
+    seen_ns: int
+    palm: np.ndarray    # the palm keypoint then
+    width: float        # the published closing width then (0: nothing between the pads)
 
 
 class _Counts:
@@ -120,8 +131,7 @@ class Planner:
         self.checker.forget()
         self.prev_standoff: np.ndarray | None = None
         self.prev_key: tuple[int, bool] | None = None
-        # pose, score, seen, palm then, width then
-        self._tracks: dict[int, tuple[np.ndarray, float, int, np.ndarray, float]] = {}
+        self._tracks: dict[int, _Track] = {}
         self.selection: Selection | None = None
         self.latched: Latched | None = None
         self._last_status: tuple | None = None
@@ -373,22 +383,22 @@ class Planner:
         for r, gid in enumerate(ids.tolist()):
             old = self._tracks.get(gid)
             if old is not None:
-                poses[r, :3, 3] = cfg.pose_memory * old[0][:3, 3] + (1.0 - cfg.pose_memory) * poses[r, :3, 3]
-                scores[r] = w.score_memory * old[1] + (1.0 - w.score_memory) * raw[r]
-            tracks[gid] = (poses[r], scores[r], now_ns, palm, float(widths[r]))
+                poses[r, :3, 3] = cfg.pose_memory * old.pose[:3, 3] + (1.0 - cfg.pose_memory) * poses[r, :3, 3]
+                scores[r] = w.score_memory * old.score + (1.0 - w.score_memory) * raw[r]
+            tracks[gid] = _Track(poses[r], float(scores[r]), now_ns, palm, float(widths[r]))
         chosen = None if self.prev_key is None else self.prev_key[0]
         if chosen is not None and chosen not in tracks and chosen in self._tracks:
-            old_pose, old_score, seen_ns, seen_palm, seen_width = self._tracks[chosen]
-            still_there = cfg.keep_missing_palm_m > 0 and float(np.linalg.norm(palm - seen_palm)) <= cfg.keep_missing_palm_m
-            if seen_width <= 0.0:
+            last = self._tracks[chosen]
+            still_there = cfg.keep_missing_palm_m > 0 and float(np.linalg.norm(palm - last.palm)) <= cfg.keep_missing_palm_m
+            if last.width <= 0.0:
                 # its last evaluation found nothing between the pads (the refinement keeps such a
                 # grasp a few clouds on its smoothed score, then drops it): it left the set for
                 # that, not because it fell out of the best 100
                 self.metrics.count("dropped_empty_choice")
-            elif now_ns - seen_ns <= cfg.keep_missing_s * 1e9 or still_there:
-                tracks[chosen] = (old_pose, old_score, seen_ns, seen_palm, seen_width)
-                poses = np.concatenate([poses, old_pose[None]])
-                scores = np.concatenate([scores, [old_score]])
+            elif now_ns - last.seen_ns <= cfg.keep_missing_s * 1e9 or still_there:
+                tracks[chosen] = last
+                poses = np.concatenate([poses, last.pose[None]])
+                scores = np.concatenate([scores, [last.score]])
                 ids = np.concatenate([ids, [chosen]])
                 self.metrics.count("kept_missing_grasp")
         self._tracks = tracks  # only this set's ids (and a missing choice): bounded
