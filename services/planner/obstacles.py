@@ -201,6 +201,38 @@ def _third_nearest(z: np.ndarray) -> float:
     return float(np.partition(z, k)[k])
 
 
+def limit_push_at_fingers(grasp: np.ndarray, pushed: np.ndarray, object_points: np.ndarray,
+                          margin_m: float) -> np.ndarray:
+    """The pushed grasp pose, pulled back so the open fingertips stop ``margin_m`` short of the
+    object points ahead of them.
+
+    `limit_push` keeps the palm off the object; the fingers reach 5.4 cm further and straddle
+    the object only where it lies between them. Where object points lie in front of a finger (a
+    plate's face beside its rim, a bowl's wall, cloth lying on the palm), the push drives the
+    fingertips into it: the giver lets go once both fingers touch, the fingers still open
+    (ours: over 719 recorded attempts, the 45 whose pushed pose put seen object points inside a
+    finger succeeded 13 % of the time, those clear 73 %). Points already inside a finger at the
+    grasp pose (the checks passed it) leave the grasp unpushed. The third nearest point counts
+    (two stray depth points tolerated); the result lies on the checked line.
+    """
+    from common.robot import gripper as gr
+
+    pts = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
+    d_push = float(np.linalg.norm(pushed[:3, 3] - grasp[:3, 3]))
+    if not len(pts) or d_push <= 0.0:
+        return pushed
+    local = (pts - grasp[:3, 3]) @ grasp[:3, :3]
+    ahead = []
+    for box in gr.gripper_boxes()[1:]:
+        foot = np.all(np.abs(local[:, :2] - box.center[:2]) <= box.half_extents[:2] + margin_m, axis=1)
+        ahead.append(local[foot & (local[:, 2] > gr.FINGER_BASE_Z), 2])
+    z = np.concatenate(ahead)
+    if not len(z):
+        return pushed
+    room = _third_nearest(z) - (gr.FINGER_BASE_Z + gr.FINGER_LENGTH) - margin_m
+    return _push_to(grasp, pushed, float(np.clip(room, 0.0, d_push)))
+
+
 def limit_push_at_palm(grasp: np.ndarray, pushed: np.ndarray, palm: np.ndarray, clearance_m: float) -> np.ndarray:
     """The pushed grasp pose, pulled back so the fingertips stay ``clearance_m`` from the giver's palm.
 

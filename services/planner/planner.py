@@ -43,6 +43,7 @@ from services.planner.obstacles import (
     forearm_frame,
     giver_arm_points,
     limit_push,
+    limit_push_at_fingers,
     limit_push_at_palm,
     subsample,
     with_object_obstacles,
@@ -242,6 +243,8 @@ class Planner:
             if clouds is not None and sel.grasp is not None:
                 pushed = limit_push(sel.grasp, sel.pushed, np.asarray(clouds.object_points), cfg.push_palm_margin_m,
                                     cfg.push_backoff_max_m)
+                pushed = limit_push_at_fingers(sel.grasp, pushed, np.asarray(clouds.object_points),
+                                               cfg.push_finger_margin_m)
                 pushed = limit_push_at_palm(sel.grasp, pushed, np.asarray(clouds.palm.position),
                                             cfg.push_giver_palm_clearance_m)
             self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, pushed, sel.standoff, sel.grasp)
@@ -370,7 +373,13 @@ class Planner:
           often to gate this). Not a choice whose last published width was 0: the latest cloud
           put nothing between its pads, and the refinement dropped it for that (ours: such kept
           choices were executed 0.3-6 s later in 15 of 178 recorded attempts, and 12 of those
-          failed, 6 of them drops; `dropped_empty_choice` in metrics/planner).
+          failed, 6 of them drops; `dropped_empty_choice` in metrics/planner). Nor one whose
+          place holds fewer than ``keep_missing_min_points`` of this cloud's object points between
+          its pads: the object turned or slid while the palm keypoint stayed within
+          ``keep_missing_palm_m`` (ours: over 689 recorded attempts, the 132 that started with no
+          object point between the pads succeeded 25 % of the time, the rest 68 %; in the drops
+          looked at, a fork and two pairs of scissors, the palm met the object's end and the
+          giver let go before the fingers closed).
         """
         w, cfg = self.weights, self.config
         poses = np.array(grasps.poses, dtype=np.float64).reshape(-1, 4, 4)
@@ -395,6 +404,10 @@ class Planner:
                 # grasp a few clouds on its smoothed score, then drops it): it left the set for
                 # that, not because it fell out of the best 100
                 self.metrics.count("dropped_empty_choice")
+            elif not self._holds_object(last.pose, clouds):
+                # where it was, this cloud puts no object point between its pads: the object has
+                # turned or shifted under a palm keypoint that stayed put
+                self.metrics.count("dropped_off_object_choice")
             elif now_ns - last.seen_ns <= cfg.keep_missing_s * 1e9 or still_there:
                 tracks[chosen] = last
                 poses = np.concatenate([poses, last.pose[None]])
@@ -403,6 +416,17 @@ class Planner:
                 self.metrics.count("kept_missing_grasp")
         self._tracks = tracks  # only this set's ids (and a missing choice): bounded
         return poses, scores, ids
+
+    def _holds_object(self, grasp: np.ndarray, clouds: m.HandObjectClouds) -> bool:
+        """At least ``keep_missing_min_points`` of this cloud's object points lie between the
+        pads of ``grasp`` (the open gripper's closing region)."""
+        from common.robot.gripper import points_in_closing_region
+
+        need = self.config.keep_missing_min_points
+        if need <= 0:
+            return True
+        obj = np.asarray(clouds.object_points, dtype=np.float64).reshape(-1, 3)
+        return len(obj) >= need and int(points_in_closing_region(grasp, obj).sum()) >= need
 
     def _observation(self, now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q):
         standoff = None

@@ -33,11 +33,11 @@ def object_points(n: int = 300, seed: int = 1) -> np.ndarray:
     return (OBJECT + rng.uniform(-0.03, 0.03, (n, 3))).astype(np.float32)
 
 
-def clouds(stamp_ns: int, palm=(0.69, 0.0, 0.38), hand=None) -> m.HandObjectClouds:
+def clouds(stamp_ns: int, palm=(0.69, 0.0, 0.38), hand=None, obj=None) -> m.HandObjectClouds:
     return m.HandObjectClouds(
         header=m.Header(stamp_ns=stamp_ns),
         hand_points=hand_points() if hand is None else hand,
-        object_points=object_points(),
+        object_points=object_points() if obj is None else obj,
         # the giver faces the robot from +x: wrist-to-palm (the palm frame's x) points at the robot
         palm=m.Pose(position=tuple(palm), quaternion=(0.0, 0.0, 0.0, 1.0)),
     )

@@ -356,6 +356,30 @@ def test_a_chosen_grasp_last_seen_holding_nothing_is_not_kept(planner):
     assert planner.metrics.counters.get("dropped_empty_choice", 0) >= 1
 
 
+def test_a_kept_choice_with_no_object_between_its_pads_is_let_go(planner):
+    """The chosen grasp left the set while the palm keypoint stayed put, but the object slid
+    (or turned) away from where its pads were: kept, it would close on nothing and its palm
+    would meet the object's end (seen on a fork and on scissors; the giver lets go on the
+    palm's touch and the object falls)."""
+    out, t = run(planner, 3)
+    chosen = out.selection.grasp_id
+    keep = [i for i in range(3) if i != chosen]
+    poses = scene.grasp_poses()[keep]
+    t1 = t + 66 * MS
+    gs = m.GraspSet(header=m.Header(stamp_ns=t1), poses=np.ascontiguousarray(poses), scores=np.full(2, 0.8, np.float32),
+                    ids=np.array(keep, dtype=np.int64), widths=np.full(2, 0.05, np.float32))
+    state = scene.robot_state(t1, planner.q_home, planner.kin)
+    out = planner.tick(t1, gs, scene.clouds(t1), state)
+    assert out.selection.grasp_id == chosen  # the object still between its pads: kept
+    moved = scene.object_points() + np.float32([0.0, 0.0, 0.09])  # 9 cm up, the palm where it was
+    t2 = t1 + int(planner.config.keep_choice_s * 1e9) + 66 * MS
+    gs = m.GraspSet(header=m.Header(stamp_ns=t2), poses=np.ascontiguousarray(poses), scores=np.full(2, 0.8, np.float32),
+                    ids=np.array(keep, dtype=np.int64), widths=np.full(2, 0.05, np.float32))
+    out = planner.tick(t2, gs, scene.clouds(t2, obj=moved), scene.robot_state(t2, planner.q_home, planner.kin))
+    assert out.selection is None or out.selection.grasp_id != chosen
+    assert planner.metrics.counters.get("dropped_off_object_choice", 0) >= 1
+
+
 def test_the_prefilter_never_rejects_what_the_exact_checks_pass(shared_checker):
     """The checks that need no IK (gripper spheres at the standoff and along the grasp line,
     gripper and closing-region boxes at the grasp) only skip candidates the exact checks fail."""
@@ -411,6 +435,32 @@ def test_push_stops_short_of_the_object_reaching_the_palm():
     np.testing.assert_allclose(limit_push(grasp, pushed, obj + [0.05, 0, 0], 0.01), pushed)
     stray = np.concatenate([obj + [0, 0, 0.1], [[0, 0, 0.06], [0, 0.01, 0.061]]])
     np.testing.assert_allclose(limit_push(grasp, pushed, stray, 0.01), pushed)
+
+
+def test_push_stops_short_of_the_object_in_front_of_a_fingertip():
+    """A plate's face beside the rim the fingers straddle: pushed 5 cm, the fingertip presses
+    it and the giver lets go with the fingers open."""
+    from common.robot import gripper as gr
+    from services.planner.obstacles import limit_push_at_fingers
+
+    grasp = np.eye(4)
+    pushed = grasp.copy()
+    pushed[2, 3] = 0.05
+    tip = gr.FINGER_BASE_Z + gr.FINGER_LENGTH
+    y_left = gr.MAX_WIDTH / 2 + gr.FINGER_THICKNESS / 2  # the left finger's centre line
+    # a sheet 2 cm beyond the left fingertip, under that finger only
+    xs, ys = np.meshgrid(np.linspace(-0.02, 0.02, 6), np.linspace(y_left - 0.008, y_left + 0.03, 6))
+    sheet = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, tip + 0.02)], axis=1)
+    out = limit_push_at_fingers(grasp, pushed, sheet, margin_m=0.005)
+    np.testing.assert_allclose(out[:3, 3], [0.0, 0.0, 0.015], atol=1e-9)
+    # the same points between the fingers (the object the pads close on) or far ahead: the full push
+    between = sheet.copy()
+    between[:, 1] -= y_left
+    np.testing.assert_allclose(limit_push_at_fingers(grasp, pushed, between, 0.005), pushed)
+    np.testing.assert_allclose(limit_push_at_fingers(grasp, pushed, sheet + [0, 0, 0.06], 0.005), pushed)
+    # a point already inside the finger at the grasp pose: not pushed at all
+    inside = np.concatenate([sheet, np.repeat([[0.0, y_left, tip - 0.01]], 3, axis=0)])
+    np.testing.assert_allclose(limit_push_at_fingers(grasp, pushed, inside, 0.005), grasp)
 
 
 def test_a_grasp_too_deep_for_the_palm_backs_off_while_the_pads_still_hold():
