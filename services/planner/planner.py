@@ -375,11 +375,12 @@ class Planner:
           choices were executed 0.3-6 s later in 15 of 178 recorded attempts, and 12 of those
           failed, 6 of them drops; `dropped_empty_choice` in metrics/planner). Nor one whose
           place holds fewer than ``keep_missing_min_points`` of this cloud's object points between
-          its pads: the object turned or slid while the palm keypoint stayed within
-          ``keep_missing_palm_m`` (ours: over 689 recorded attempts, the 132 that started with no
-          object point between the pads succeeded 25 % of the time, the rest 68 %; in the drops
-          looked at, a fork and two pairs of scissors, the palm met the object's end and the
-          giver let go before the fingers closed).
+          its pads, or with more than two inside the open gripper: the object turned or slid
+          while the palm keypoint stayed within ``keep_missing_palm_m`` (ours: over 689 recorded
+          attempts, the 132 that started with no object point between the pads succeeded 25 % of
+          the time, the rest 68 %; in the drops looked at, a fork and two pairs of scissors, the
+          palm met the object's end and the giver let go before the fingers closed; a container,
+          a bowl and the T-shirt were grasped from a kept pose the latest cloud put inside them).
         """
         w, cfg = self.weights, self.config
         poses = np.array(grasps.poses, dtype=np.float64).reshape(-1, 4, 4)
@@ -405,8 +406,9 @@ class Planner:
                 # that, not because it fell out of the best 100
                 self.metrics.count("dropped_empty_choice")
             elif not self._holds_object(last.pose, clouds):
-                # where it was, this cloud puts no object point between its pads: the object has
-                # turned or shifted under a palm keypoint that stayed put
+                # where it was, this cloud puts no object point between its pads, or puts the
+                # object inside the gripper: the object has turned or shifted under a palm
+                # keypoint that stayed put
                 self.metrics.count("dropped_off_object_choice")
             elif now_ns - last.seen_ns <= cfg.keep_missing_s * 1e9 or still_there:
                 tracks[chosen] = last
@@ -418,15 +420,21 @@ class Planner:
         return poses, scores, ids
 
     def _holds_object(self, grasp: np.ndarray, clouds: m.HandObjectClouds) -> bool:
-        """At least ``keep_missing_min_points`` of this cloud's object points lie between the
-        pads of ``grasp`` (the open gripper's closing region)."""
-        from common.robot.gripper import points_in_closing_region
+        """What grasping asks of every grasp it publishes, on this cloud: at least
+        ``keep_missing_min_points`` of the object points between the pads of ``grasp`` (the open
+        gripper's closing region), and none inside the open gripper itself past two strays
+        (its palm and finger boxes; grasping's ``object_core_tolerance`` is 0)."""
+        from common.robot import gripper as gr
 
         need = self.config.keep_missing_min_points
         if need <= 0:
             return True
         obj = np.asarray(clouds.object_points, dtype=np.float64).reshape(-1, 3)
-        return len(obj) >= need and int(points_in_closing_region(grasp, obj).sum()) >= need
+        if len(obj) < need or int(gr.points_in_closing_region(grasp, obj).sum()) < need:
+            return False
+        local = (obj - grasp[:3, 3]) @ grasp[:3, :3]
+        inside = sum(int(np.all(np.abs(local - b.center) <= b.half_extents, axis=1).sum()) for b in gr.gripper_boxes())
+        return inside <= gr.PINCH_STRAY_POINTS
 
     def _observation(self, now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q):
         standoff = None

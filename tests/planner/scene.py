@@ -14,11 +14,12 @@ OBJECT = np.array([0.55, 0.0, 0.40])
 
 
 def grasp_poses() -> np.ndarray:
-    """Three grasps on an object at OBJECT, 8 cm before it along the approach, all reachable."""
+    """Three grasps on an object at OBJECT, the hand frame 10 cm before it along the approach (the
+    palm clear of the object, which reaches between the pads), all reachable."""
     a = APPROACH[:, 2]
     out = []
     for dy in (0.0, 0.02, -0.02):
-        out.append(make_transform(APPROACH, OBJECT - 0.08 * a + [0.0, dy, 0.0]))
+        out.append(make_transform(APPROACH, OBJECT - 0.10 * a + [0.0, dy, 0.0]))
     return np.stack(out)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from common import messages as m
@@ -356,11 +357,12 @@ def test_a_chosen_grasp_last_seen_holding_nothing_is_not_kept(planner):
     assert planner.metrics.counters.get("dropped_empty_choice", 0) >= 1
 
 
-def test_a_kept_choice_with_no_object_between_its_pads_is_let_go(planner):
+@pytest.mark.parametrize("shift", [(0.0, 0.0, 0.09), "into_palm"], ids=["off_the_pads", "into_the_palm"])
+def test_a_kept_choice_the_object_has_left_is_let_go(planner, shift):
     """The chosen grasp left the set while the palm keypoint stayed put, but the object slid
-    (or turned) away from where its pads were: kept, it would close on nothing and its palm
-    would meet the object's end (seen on a fork and on scissors; the giver lets go on the
-    palm's touch and the object falls)."""
+    (or turned) away from where its pads were, or into its palm: kept, it would close on
+    nothing, or its palm would meet the object first (seen on a fork and on scissors; the
+    giver lets go on the palm's touch and the object falls)."""
     out, t = run(planner, 3)
     chosen = out.selection.grasp_id
     keep = [i for i in range(3) if i != chosen]
@@ -371,7 +373,10 @@ def test_a_kept_choice_with_no_object_between_its_pads_is_let_go(planner):
     state = scene.robot_state(t1, planner.q_home, planner.kin)
     out = planner.tick(t1, gs, scene.clouds(t1), state)
     assert out.selection.grasp_id == chosen  # the object still between its pads: kept
-    moved = scene.object_points() + np.float32([0.0, 0.0, 0.09])  # 9 cm up, the palm where it was
+    if shift == "into_palm":  # 4 cm toward the robot along the approach: into the palm and fingers
+        moved = scene.object_points() - np.float32(0.04 * scene.APPROACH[:, 2])
+    else:  # 9 cm up, the palm keypoint where it was
+        moved = scene.object_points() + np.float32(shift)
     t2 = t1 + int(planner.config.keep_choice_s * 1e9) + 66 * MS
     gs = m.GraspSet(header=m.Header(stamp_ns=t2), poses=np.ascontiguousarray(poses), scores=np.full(2, 0.8, np.float32),
                     ids=np.array(keep, dtype=np.int64), widths=np.full(2, 0.05, np.float32))
