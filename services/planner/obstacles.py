@@ -213,7 +213,8 @@ def limit_push_at_fingers(grasp: np.ndarray, pushed: np.ndarray, object_points: 
     (ours: over 719 recorded attempts, the 45 whose pushed pose put seen object points inside a
     finger succeeded 13 % of the time, those clear 73 %). Points already inside a finger at the
     grasp pose (the checks passed it) leave the grasp unpushed. The third nearest point counts
-    (two stray depth points tolerated); the result lies on the checked line.
+    (two stray depth points tolerated); the result lies on the checked line. Opt-in
+    (``push_finger_margin_m``; the runs with it on scored below the code without it, README).
     """
     from common.robot import gripper as gr
 

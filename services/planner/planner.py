@@ -243,8 +243,9 @@ class Planner:
             if clouds is not None and sel.grasp is not None:
                 pushed = limit_push(sel.grasp, sel.pushed, np.asarray(clouds.object_points), cfg.push_palm_margin_m,
                                     cfg.push_backoff_max_m)
-                pushed = limit_push_at_fingers(sel.grasp, pushed, np.asarray(clouds.object_points),
-                                               cfg.push_finger_margin_m)
+                if cfg.push_finger_margin_m is not None:
+                    pushed = limit_push_at_fingers(sel.grasp, pushed, np.asarray(clouds.object_points),
+                                                   cfg.push_finger_margin_m)
                 pushed = limit_push_at_palm(sel.grasp, pushed, np.asarray(clouds.palm.position),
                                             cfg.push_giver_palm_clearance_m)
             self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, pushed, sel.standoff, sel.grasp)
@@ -373,7 +374,9 @@ class Planner:
           often to gate this). Not a choice whose last published width was 0: the latest cloud
           put nothing between its pads, and the refinement dropped it for that (ours: such kept
           choices were executed 0.3-6 s later in 15 of 178 recorded attempts, and 12 of those
-          failed, 6 of them drops; `dropped_empty_choice` in metrics/planner). Nor one whose
+          failed, 6 of them drops; `dropped_empty_choice` in metrics/planner). Opt-in
+          (``keep_missing_min_points`` > 0; off by default: the runs with it on scored below the
+          code without it, README "Runs of 24 Dec"): nor one whose
           place holds fewer than ``keep_missing_min_points`` of this cloud's object points between
           its pads, or with more than two inside the open gripper: the object turned or slid
           while the palm keypoint stayed within ``keep_missing_palm_m`` (ours: over 689 recorded

@@ -358,11 +358,13 @@ def test_a_chosen_grasp_last_seen_holding_nothing_is_not_kept(planner):
 
 
 @pytest.mark.parametrize("shift", [(0.0, 0.0, 0.09), "into_palm"], ids=["off_the_pads", "into_the_palm"])
-def test_a_kept_choice_the_object_has_left_is_let_go(planner, shift):
+def test_a_kept_choice_the_object_has_left_is_let_go(shared_checker, shift):
     """The chosen grasp left the set while the palm keypoint stayed put, but the object slid
     (or turned) away from where its pads were, or into its palm: kept, it would close on
     nothing, or its palm would meet the object first (seen on a fork and on scissors; the
-    giver lets go on the palm's touch and the object falls)."""
+    giver lets go on the palm's touch and the object falls). Opt-in (`keep_missing_min_points`)."""
+    shared_checker._seeds.clear()
+    planner = Planner(PlannerConfig(keep_missing_min_points=1), checker=shared_checker)
     out, t = run(planner, 3)
     chosen = out.selection.grasp_id
     keep = [i for i in range(3) if i != chosen]
