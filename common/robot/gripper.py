@@ -258,16 +258,22 @@ def pinches(grasps: np.ndarray, points: np.ndarray, margin: float = 0.0,
     return np.count_nonzero(inside, axis=-1) > PINCH_STRAY_POINTS
 
 
-def gripper_collision(grasps: np.ndarray, points: np.ndarray, width: float = MAX_WIDTH,
+def points_in_gripper(grasps: np.ndarray, points: np.ndarray, width: float = MAX_WIDTH,
                       margin: float = 0.0) -> np.ndarray:
-    """(N,) bool: does any point lie in the palm or a finger (boxes grown by margin) of each grasp."""
+    """(N, P) bool: which points lie in the palm or a finger (boxes grown by margin) of each
+    grasp ((P,) for one grasp)."""
     poses, single = _as_poses(grasps)
     local = _points_in_hand(poses, points)
     hit = np.zeros(local[0].shape, dtype=bool)
     for box in gripper_boxes(width):
         hit |= _inside_box(local, box, margin)
-    result = hit.any(axis=1)
-    return result[0] if single else result
+    return hit[0] if single else hit
+
+
+def gripper_collision(grasps: np.ndarray, points: np.ndarray, width: float = MAX_WIDTH,
+                      margin: float = 0.0) -> np.ndarray:
+    """(N,) bool: does any point lie in the palm or a finger (boxes grown by margin) of each grasp."""
+    return np.asarray(points_in_gripper(grasps, points, width, margin)).any(axis=-1)
 
 
 def gripper_min_distance(grasps: np.ndarray, points: np.ndarray,

@@ -214,7 +214,7 @@ def limit_push_at_fingers(grasp: np.ndarray, pushed: np.ndarray, object_points: 
     finger succeeded 13 % of the time, those clear 73 %). Points already inside a finger at the
     grasp pose (the checks passed it) leave the grasp unpushed. The third nearest point counts
     (two stray depth points tolerated); the result lies on the checked line. Opt-in
-    (``push_finger_margin_m``; the runs with it on scored below the code without it, README).
+    (``push_finger_margin_m``; the runs with it on did not score above the code without it, README).
     """
     from common.robot import gripper as gr
 

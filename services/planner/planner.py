@@ -374,10 +374,10 @@ class Planner:
           often to gate this). Not a choice whose last published width was 0: the latest cloud
           put nothing between its pads, and the refinement dropped it for that (ours: such kept
           choices were executed 0.3-6 s later in 15 of 178 recorded attempts, and 12 of those
-          failed, 6 of them drops; `dropped_empty_choice` in metrics/planner). Opt-in
-          (``keep_missing_min_points`` > 0; off by default: the runs with it on scored below the
-          code without it, README "Runs of 24 Dec"): nor one whose
-          place holds fewer than ``keep_missing_min_points`` of this cloud's object points between
+          failed, 6 of them drops; `dropped_empty_choice` in metrics/planner). With
+          ``keep_missing_min_points`` > 0 (opt-in; off by default: the runs with it on did not
+          score above the code without it, README "Runs of 24 Dec"), nor one whose place holds
+          fewer than ``keep_missing_min_points`` of this cloud's object points between
           its pads, or with more than two inside the open gripper: the object turned or slid
           while the palm keypoint stayed within ``keep_missing_palm_m`` (ours: over 689 recorded
           attempts, the 132 that started with no object point between the pads succeeded 25 % of
@@ -435,9 +435,7 @@ class Planner:
         obj = np.asarray(clouds.object_points, dtype=np.float64).reshape(-1, 3)
         if len(obj) < need or int(gr.points_in_closing_region(grasp, obj).sum()) < need:
             return False
-        local = (obj - grasp[:3, 3]) @ grasp[:3, :3]
-        inside = sum(int(np.all(np.abs(local - b.center) <= b.half_extents, axis=1).sum()) for b in gr.gripper_boxes())
-        return inside <= gr.PINCH_STRAY_POINTS
+        return int(gr.points_in_gripper(grasp, obj).sum()) <= gr.PINCH_STRAY_POINTS
 
     def _observation(self, now_ns, fresh, vision_fresh, hand_visible, clouds, sel, state, T_hand, q):
         standoff = None
