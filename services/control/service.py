@@ -78,13 +78,31 @@ class ControlService(Service):
         if self.clock.epoch == self._epoch:
             return
         self._epoch = self.clock.epoch
+        self._restart("clock_resets", "the clock went back (a new sim world): controller restarted")
+
+    def _state_went_back(self, st: m.RobotState) -> bool:
+        """A robot state stamped before the last one is a new sim world, seen before the clock.
+
+        The sim publishes the new world's first state before its first clock message, so the old
+        controller used to take that state (the arm at home) and step its old trajectory from the
+        previous world's pose: one setpoint 1.6 rad from the arm, refused by the driver as a jump
+        (rejected_jump in metrics/sim, in most evaluation episodes), which libfranka would abort
+        on. Now the controller restarts and the tick sends nothing; the clock reset that follows
+        restarts it once more, on the new timeline, from the next state.
+        """
+        if self._prev_stamp is None or st.header.stamp_ns >= self._prev_stamp:
+            return False
+        self._restart("state_resets", "the robot state went back in time (a new sim world): controller restarted")
+        return True
+
+    def _restart(self, counter: str, message: str) -> None:
         self.controller = self._new_controller()
         self._prev_stamp = None
         self._last_src = None
         self._last_step_ns = None
         self._next_status_ns = 0
-        self.metrics.count("clock_resets")
-        log.info("the clock went back (a new sim world): controller restarted")
+        self.metrics.count(counter)
+        log.info(message)
 
     def _on_health(self, service: str, alive: bool) -> None:
         if service == "planner" and not alive:
@@ -127,6 +145,8 @@ class ControlService(Service):
         """One tick on the next robot state (or on a timeout); True when a state came."""
         cfg: ControlConfig = self.config  # type: ignore[assignment]
         st = self.backend.wait_state(timeout)
+        if st is not None and self._state_went_back(st):
+            return True
         self._follow_clock_reset()
         c = self.controller
         t0 = time.perf_counter()

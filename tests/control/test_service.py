@@ -15,17 +15,29 @@ from tests.support import wait_for
 
 
 class FakeDriver:
-    """The sim's robot driver, reduced: publishes robot/state at 250 Hz, tracks commands exactly."""
+    """The sim's robot driver, reduced: publishes robot/state at 250 Hz, tracks commands exactly.
 
-    def __init__(self, bus):
+    With ``sim_clock`` it keeps its own time as the sim does: every state is followed by a clock
+    message of the same stamp, `new_world()` puts the arm back at home with the time at zero (the
+    new world's first state going out before its clock, as the sim's do), and a setpoint more
+    than 0.3 rad from the arm is refused as a jump and counted, as the sim's driver does.
+    """
+
+    MAX_JUMP_RAD = 0.3
+
+    def __init__(self, bus, sim_clock: bool = False):
         self.bus = bus
         self.kin = PandaKinematics()
         self.q = np.array(PANDA.q_home)
         self.dq = np.zeros(7)
         self.commands: list[m.JointCommand] = []
+        self.jumps: list[m.JointCommand] = []
+        self.sim_clock = sim_clock
+        self.t_ns = 1_000_000_000
         self.lock = threading.Lock()
         bus.subscribe("robot/command", m.JointCommand, queue=1, on_message=self._on_cmd)
         self.pub = bus.publisher("robot/state", m.RobotState)
+        self.clock_pub = bus.publisher("clock", m.Clock) if sim_clock else None
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -33,8 +45,21 @@ class FakeDriver:
     def _on_cmd(self, cmd):
         with self.lock:
             self.commands.append(cmd)
+            if self.sim_clock and np.max(np.abs(np.asarray(cmd.q) - self.q)) > self.MAX_JUMP_RAD:
+                self.jumps.append(cmd)
+                return
             self.q = np.array(cmd.q)
             self.dq = np.array(cmd.dq)
+
+    def now_ns(self) -> int:
+        with self.lock:
+            return self.t_ns if self.sim_clock else time.time_ns()
+
+    def new_world(self) -> None:
+        with self.lock:
+            self.q = np.array(PANDA.q_home)
+            self.dq = np.zeros(7)
+            self.t_ns = 4_000_000
 
     def _run(self):
         seq = 0
@@ -42,8 +67,13 @@ class FakeDriver:
         while not self.stop.is_set():
             with self.lock:
                 q, dq = self.q.copy(), self.dq.copy()
-            self.pub.put(m.RobotState(header=m.Header(stamp_ns=time.time_ns(), seq=seq), q=q, dq=dq,
+                stamp = self.t_ns if self.sim_clock else time.time_ns()
+                self.t_ns += 4_000_000
+            self.pub.put(m.RobotState(header=m.Header(stamp_ns=stamp, seq=seq), q=q, dq=dq,
                                       gripper_width=0.08, ee_pose=matrix_to_pose(self.kin.fk(q, "tcp"))))
+            if self.clock_pub is not None:
+                time.sleep(0.001)  # the state goes out first, as the sim's new world's does
+                self.clock_pub.put(m.Clock(header=m.Header(stamp_ns=stamp, seq=seq)))
             seq += 1
             nxt += 0.004
             time.sleep(max(0.0, nxt - time.monotonic()))
@@ -157,3 +187,38 @@ def test_a_dead_planner_brakes_the_arm_before_the_command_watchdog(bus, driver, 
     finally:
         planner.kill()
         planner.wait()
+
+
+def test_a_new_sim_world_gets_no_setpoint_from_the_old_one(bus, start_service):
+    """The sim resets the arm to home with its time at zero and sends that state before its
+    clock: control must start over from it, never step the old world's trajectory into it."""
+    driver = FakeDriver(bus, sim_clock=True)
+    try:
+        statuses = bus.subscribe("control/status", m.ControlStatus, queue=64)
+        cmd_pub = bus.publisher("planner/command", m.MotionCommand)
+        proc = start_service("services.control.service", "--sim-time")
+        assert wait_for(lambda: statuses.latest() is not None, 30), proc.log()
+        T = driver.kin.fk(PANDA.q_home, "hand")
+        T[:3, 3] += [0.15, 0.25, -0.15]
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            now = driver.now_ns()
+            cmd_pub.put(m.MotionCommand(header=m.Header(stamp_ns=now), mode="track_pose", target=matrix_to_pose(T),
+                                        deadline_ns=now + 200_000_000))
+            time.sleep(0.05)
+        with driver.lock:
+            moved = float(np.max(np.abs(driver.q - PANDA.q_home)))
+        assert moved > 0.3, proc.log()  # far enough that the old trajectory's setpoint is a jump
+        driver.new_world()
+        n_at_reset = len(driver.commands)
+        assert wait_for(lambda: len(driver.commands) > n_at_reset + 100, 15), proc.log()
+        with driver.lock:
+            after = driver.commands[n_at_reset:]
+            jumps = list(driver.jumps)
+            q_now = driver.q.copy()
+        assert not jumps, f"{len(jumps)} setpoint(s) of the old world refused as jumps"
+        assert max(float(np.max(np.abs(np.asarray(c.q) - PANDA.q_home))) for c in after) < 0.05
+        assert np.allclose(q_now, PANDA.q_home, atol=0.05)
+        assert proc.alive()
+    finally:
+        driver.close()
