@@ -77,7 +77,8 @@ def _train(args: argparse.Namespace) -> int:
     t = time.perf_counter()
     res = train(data, args.output, arch=args.arch, steps=args.steps, batch=args.batch, lr=args.lr,
                 seed=args.seed, device=args.device, threads=args.threads, crop=args.crop,
-                distractors=args.distractors, init=args.init, held=args.held)
+                distractors=args.distractors, init=args.init, held=args.held,
+                held_skin=args.held_skin)
     out = {"model": str(args.output), "arch": args.arch, "steps": res.steps, "seconds": round(time.perf_counter() - t, 1),
            "first_loss": round(res.losses[0], 4), "final_loss": round(sum(res.losses[-20:]) / len(res.losses[-20:]), 4),
            "val": res.val.as_dict() if res.val else None}
@@ -187,6 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--held", type=float, default=0.0,
                     help="share of images with an object pasted as if held: over the hand's middle, "
                          "fingers in front on one side (annotation-free negatives inside the hand's outline; 0 = off)")
+    tp.add_argument("--held-skin", type=float, default=0.0,
+                    help="share of the held objects pasted in the image's own hand colour, so that colour alone "
+                         "does not tell hand from object (0 = off)")
     tp.add_argument("--init", type=Path, metavar="MODEL.pt", help="fine-tune this checkpoint instead of starting from scratch")
     tp.add_argument("--crop", type=int, default=0, help="train on random windows of this side (multiple of 32; 0 = whole images)")
     tp.set_defaults(func=_train)

@@ -88,14 +88,18 @@ def _paste_distractors(rng: np.random.Generator, img: np.ndarray, mask: np.ndarr
     mask[on] = 0
 
 
-def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray) -> bool:
+def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, skin: float = 0.0) -> bool:
     """Paste an object as a hand holds it, in place: a box or a bottle (rotated rectangle or
     ellipse, about a palm's size) centred on a hand pixel near the hand's middle, with the hand
     in front of it on one side of a line through it (fingers curled over its near face) and
     the object in front on the other. Its pixels become not-hand; the hand pixels left on top
     stay hand. Half the objects are bright (white, cream, pale packaging): seen, a white bottle
     held in the fist was called hand almost whole, since nothing in a bare-hand recording is
-    a bright solid inside the hand's outline. False (nothing pasted) when the image shows no hand.
+    a bright solid inside the hand's outline. With probability ``skin`` the object takes this
+    image's own hand colour instead (the median of its hand pixels, 15 % either way): a banana
+    or a cream bottle in a hand of like colour was called hand (the mayo bottle's cream is the
+    sim's lightest skin tones), and an object of the hand's own colour leaves the net only the
+    shape and shading to go by. False (nothing pasted) when the image shows no hand.
     """
     rows, cols = np.nonzero(mask)
     if len(rows) < 30:
@@ -121,23 +125,26 @@ def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray) -> 
         t = rng.uniform(0, np.pi)
         side = (xx - c[0]) * np.cos(t) + (yy - c[1]) * np.sin(t) > rng.uniform(-0.5, 0.5) * a
         on &= ~(side & (mask > 0))
-    if rng.random() < 0.5:
+    if skin > 0 and rng.random() < skin:  # no draw when off: the earlier trainings replay exactly
+        colour = np.median(img[mask > 0], axis=0) * rng.uniform(0.85, 1.15) * rng.uniform(0.95, 1.05, 3)
+    elif rng.random() < 0.5:
         colour = rng.uniform(190, 255) * np.array([1.0, *rng.uniform(0.85, 1.0, 2)])[rng.permutation(3)]
     else:
         colour = rng.integers(0, 256, 3).astype(np.float64)
-    img[on] = _shade(rng, on, c, a, colour)
+    img[on] = _shade(rng, on, c, a, np.clip(colour, 0, 255))
     mask[on] = 0
     return True
 
 
-def _augment(rng: np.random.Generator, x, y, crop: int = 0, distractors: float = 0.0, held: float = 0.0):
+def _augment(rng: np.random.Generator, x, y, crop: int = 0, distractors: float = 0.0, held: float = 0.0,
+             held_skin: float = 0.0):
     import torch
 
     if distractors > 0 or held > 0:
         xs, ys = x.permute(0, 2, 3, 1).numpy().copy(), y[:, 0].numpy().copy()
         for i in range(len(xs)):
             if rng.random() < held:
-                _paste_held(rng, xs[i], ys[i])
+                _paste_held(rng, xs[i], ys[i], held_skin)
             if rng.random() < distractors:
                 _paste_distractors(rng, xs[i], ys[i])
         x, y = torch.from_numpy(xs).permute(0, 3, 1, 2).contiguous(), torch.from_numpy(ys)[:, None]
@@ -172,13 +179,15 @@ def train(
     distractors: float = 0.0,
     init: Path | None = None,
     held: float = 0.0,
+    held_skin: float = 0.0,
 ) -> TrainResult:
     """Train a `HandSegNet` on ``data`` for ``steps`` batches; save to ``out`` (when given).
 
     ``crop`` > 0 trains on random square windows of that side (a multiple of 32); evaluation
     and the saved input size stay the dataset's full size. ``distractors`` is the share of
     images that get pasted not-hand shapes (`_paste_distractors`), ``held`` the share that get an
-object pasted as if held in the hand (`_paste_held`). ``init`` fine-tunes a
+object pasted as if held in the hand (`_paste_held`), ``held_skin`` the share of those in the
+hand's own colour. ``init`` fine-tunes a
     checkpoint of the same architecture instead of starting from scratch.
     """
     import torch
@@ -216,7 +225,7 @@ object pasted as if held in the hand (`_paste_held`). ``init`` fine-tunes a
     running = None
     for step in bar:
         idx = rng.choice(train_idx, size=min(batch, len(train_idx)), replace=len(train_idx) < batch)
-        x, y = _augment(rng, images[idx].float(), masks[idx], crop, distractors, held)
+        x, y = _augment(rng, images[idx].float(), masks[idx], crop, distractors, held, held_skin)
         x, y = x.to(dev), y.to(dev)
         model.train()
         logits = model(x)
@@ -241,6 +250,7 @@ object pasted as if held in the hand (`_paste_held`). ``init`` fine-tunes a
         res.val = seg_metrics(pred, data.masks[val_idx])
     if out is not None:
         info = {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "crop": crop, "threads": threads, "distractors": distractors, "held": held,
+                "held_skin": held_skin,
                 "init": str(init) if init else None, "train_images": int(len(train_idx)),
                 "seconds": round(res.seconds, 1), "final_loss": float(np.mean(res.losses[-20:])),
                 "dataset": data.meta, "val": res.val.as_dict() if res.val else None}

@@ -125,3 +125,25 @@ def test_a_pasted_held_object_sits_on_the_hand_with_fingers_left_in_front():
         in_front += bool(((hull > 0) & (mask > 0)).sum() > 10)
     assert 8 <= in_front <= 19
     assert not _paste_held(rng, np.zeros((160, 160, 3), np.uint8), np.zeros((160, 160), np.uint8))
+
+
+def test_a_held_object_in_the_hands_own_colour_takes_that_colour():
+    """``skin=1``: the pasted object is lit like a solid but coloured like this image's hand,
+    so colour alone cannot tell the two apart (a cream bottle in a light-skinned hand)."""
+    from services.perception.train import _paste_held
+
+    rng = np.random.default_rng(5)
+    hand = np.zeros((160, 160), np.uint8)
+    hand[60:110, 55:105] = 1
+    skin = np.array((200, 150, 120), np.uint8)
+    for _ in range(10):
+        img = np.zeros((160, 160, 3), np.uint8)
+        img[hand > 0] = skin
+        mask = hand.copy()
+        assert _paste_held(rng, img, mask, skin=1.0)
+        painted = (img != np.where(hand[..., None] > 0, skin, 0)).any(axis=-1) | ((hand > 0) & (mask == 0))
+        med = np.median(img[painted].astype(float), axis=0)
+        # hue kept: the channels' ratios within the paste's 5 % jitter and its lighting
+        ratio = (med / med.sum()) / (skin / skin.sum())
+        assert np.all(np.abs(ratio - 1.0) < 0.15), (med, skin)
+        assert not (painted & (mask > 0)).any()
