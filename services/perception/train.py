@@ -53,16 +53,17 @@ class TrainResult:
     steps: int = 0
 
 
-def _shade(rng: np.random.Generator, on: np.ndarray, c: tuple[int, int], size: int, colour: np.ndarray) -> np.ndarray:
+def _shade(rng: np.random.Generator, on: np.ndarray, c: tuple[int, int], size: int, colour: np.ndarray,
+           noise: float = 12.0) -> np.ndarray:
     """Pixel colours of a solid of `colour` over the `on` pixels, lit by a brightness ramp from a
-    random side (a held bottle is bright on one side, dark on the other) with some noise, so
-    flat colour is not the cue that tells it from a hand."""
+    random side (a held bottle is bright on one side, dark on the other) with per-pixel noise of
+    std ``noise``, so flat colour is not the cue that tells it from a hand."""
     h, w = on.shape
     yy, xx = np.mgrid[0:h, 0:w]
     d = rng.normal(size=2)
     ramp = ((xx - c[0]) * d[0] + (yy - c[1]) * d[1]) / (np.hypot(*d) * max(size, 1))
     light = np.clip(1.0 + rng.uniform(0.2, 0.6) * ramp, 0.3, 1.5)[..., None]
-    shade = rng.normal(0, 12, (h, w, 1))
+    shade = rng.normal(0, noise, (h, w, 1))
     return np.clip(colour * light[on] + shade[on], 0, 255)
 
 
@@ -99,7 +100,7 @@ def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, ski
     image's own hand colour instead (the median of its hand pixels, 15 % either way): a banana
     or a cream bottle in a hand of like colour was called hand (the mayo bottle's cream is the
     sim's lightest skin tones), and an object of the hand's own colour leaves the net only the
-    shape and shading to go by. False (nothing pasted) when the image shows no hand.
+    shape and shading to go by; it is as smooth as the hand (no grain). False (nothing pasted) when the image shows no hand.
     """
     rows, cols = np.nonzero(mask)
     if len(rows) < 30:
@@ -125,13 +126,16 @@ def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, ski
         t = rng.uniform(0, np.pi)
         side = (xx - c[0]) * np.cos(t) + (yy - c[1]) * np.sin(t) > rng.uniform(-0.5, 0.5) * a
         on &= ~(side & (mask > 0))
+    noise = 12.0
     if skin > 0 and rng.random() < skin:  # no draw when off: the earlier trainings replay exactly
         colour = np.median(img[mask > 0], axis=0) * rng.uniform(0.85, 1.15) * rng.uniform(0.95, 1.05, 3)
+        # smooth as the rendered hand is: a grain would tell it from the hand by texture alone
+        noise = float(rng.uniform(0.0, 4.0))
     elif rng.random() < 0.5:
         colour = rng.uniform(190, 255) * np.array([1.0, *rng.uniform(0.85, 1.0, 2)])[rng.permutation(3)]
     else:
         colour = rng.integers(0, 256, 3).astype(np.float64)
-    img[on] = _shade(rng, on, c, a, np.clip(colour, 0, 255))
+    img[on] = _shade(rng, on, c, a, np.clip(colour, 0, 255), noise)
     mask[on] = 0
     return True
 
