@@ -100,7 +100,8 @@ def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, ski
     image's own hand colour instead (the median of its hand pixels, 15 % either way): a banana
     or a cream bottle in a hand of like colour was called hand (the mayo bottle's cream is the
     sim's lightest skin tones), and an object of the hand's own colour leaves the net only the
-    shape and shading to go by; it is as smooth as the hand (no grain). False (nothing pasted) when the image shows no hand.
+    shape and shading to go by; it is as smooth as the hand (no grain). False (nothing pasted)
+    when the image shows no hand.
     """
     rows, cols = np.nonzero(mask)
     if len(rows) < 30:
