@@ -105,7 +105,11 @@ class NetConfig(BaseModel):
         default=True,
         description="hand = net mask OR near the tracked skeleton (the radii below): fewer hand points called object",
     )
-    union_finger_radius_m: float = Field(default=0.015, gt=0.0, description="skeleton radius of the union (tighter than the fallback's)")
+    union_finger_radius_m: float = Field(
+        default=0.02, gt=0.0,
+        description="skeleton radius of the union (tighter than the fallback's); 0.015 until the fourth-round net, "
+                    "which calls more of the hand object and less of the object hand: with 0.02 it is better than "
+                    "the third round at 0.015 on every held-out figure (services/perception/models/README.md)")
     union_palm_radius_m: float = Field(default=0.035, gt=0.0)
     gate_radius_m: float = Field(
         default=0.07, ge=0.0,
