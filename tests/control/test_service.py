@@ -20,7 +20,9 @@ class FakeDriver:
     With ``sim_clock`` it keeps its own time as the sim does: every state is followed by a clock
     message of the same stamp, `new_world()` puts the arm back at home with the time at zero (the
     new world's first state going out before its clock, as the sim's do), and a setpoint more
-    than 0.3 rad from the arm is refused as a jump and counted, as the sim's driver does.
+    than 0.3 rad from the arm is refused as a jump and counted, as the sim's driver does. A
+    command computed from a state of the old world and still in flight at the swap is dropped
+    (counted in ``in_flight_old``): the sim's new world is a new process that never gets it.
     """
 
     MAX_JUMP_RAD = 0.3
@@ -32,6 +34,7 @@ class FakeDriver:
         self.dq = np.zeros(7)
         self.commands: list[m.JointCommand] = []
         self.jumps: list[m.JointCommand] = []
+        self.in_flight_old = 0
         self.sim_clock = sim_clock
         self.t_ns = 1_000_000_000
         self.lock = threading.Lock()
@@ -44,6 +47,12 @@ class FakeDriver:
 
     def _on_cmd(self, cmd):
         with self.lock:
+            src = cmd.header.source_stamp_ns
+            if self.sim_clock and src is not None and src > self.t_ns:
+                # computed from a state of the world before new_world(), in flight at the swap:
+                # the sim's new world is a new process, which never receives those
+                self.in_flight_old += 1
+                return
             self.commands.append(cmd)
             if self.sim_clock and np.max(np.abs(np.asarray(cmd.q) - self.q)) > self.MAX_JUMP_RAD:
                 self.jumps.append(cmd)
