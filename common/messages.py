@@ -207,8 +207,12 @@ class MotionCommand(Message):
     - grasp_line: open-loop straight line from the current pose to ``target`` (the grasp pose
       pushed forward), close the gripper, then retreat to ``retreat`` (the standoff).
     ``obstacles`` are the hand points (base frame) that control's collision policy avoids.
+    ``grasp_width`` (grasp_line, v2): the width the object fills between the pads, as grasping
+    measured it; control starts closing before the line ends so the fingers are near it on arrival.
     """
 
+    SCHEMA_VERSION: ClassVar[int] = 2
+    READS_VERSIONS: ClassVar[tuple[int, ...]] = (1,)
     mode: MotionMode
     target: Pose | None = None
     retreat: Pose | None = None
@@ -217,6 +221,7 @@ class MotionCommand(Message):
     obstacles: Array(np.float32, (None, 3), max_elems=3 * 20_000) | None = None
     deadline_ns: int = Field(ge=0, description="stamp after which control treats this as stale")
     grasp_id: int | None = None
+    grasp_width: float | None = Field(default=None, ge=0.0, le=0.1)
 
 
 class TaskStatus(Message):

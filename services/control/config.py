@@ -104,6 +104,15 @@ class GraspLineConfig(_Cfg):
     close_width: float = Field(default=0.0, ge=0, le=0.08, description="grasp target width (m)")
     close_force: float = Field(default=40.0, ge=0, le=140.0, description="grasp force (N); 70 (the Franka Hand's continuous force, and the limit of the grasp physics test) was tried on 23 Dec: household 18 -> 21 of 26 on seed 0, but systematic 23 -> 19 of 30, three cereal-box pinches on the box's end edge squeezed out")
     close_speed: float = Field(default=0.2, gt=0, le=0.2, description="finger speed (m/s); the Franka Hand's fastest, because HandoverSim's giver lets go 0.1 s after the object first touches the robot, closed or not")
+    close_early_margin_m: float | None = Field(
+        default=None, ge=0, le=0.08,
+        description="opt-in, None = off (close once the line has ended, the paper's order): close during the "
+                    "line's last stretch, so the fingers are this much wider than the grasp's width "
+                    "(MotionCommand.grasp_width) when the line ends (ours: HandoverSim's giver lets go 0.1 s after "
+                    "the pads or the palm first touch the object, and closing from open takes 0.3-0.4 s; with 0.01, "
+                    "four runs of 24 Dec: household 38 of 52 against 39, systematic seed 0 11 of 15 against 13, a "
+                    "finger reaching a banana and a cereal box before the line ended pushed them off the pads)")
+    close_early_max_s: float = Field(default=0.4, ge=0, description="the earliest the fingers start closing before the line ends (s)")
     close_timeout_s: float = Field(default=1.5, gt=0, description="time allowed for the fingers to close before retreating anyway")
     settle_s: float = Field(default=0.3, ge=0, description="finger width must stay still this long to count as closed")
     max_ik_error_m: float = Field(default=0.005, gt=0, description="IK position error (m) above which the line is refused")

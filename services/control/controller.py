@@ -17,7 +17,9 @@ runs on the service thread never sees half of one.
 
 Mode semantics (common/messages.py, MotionCommand): home (RMPflow to the home configuration),
 track_pose (RMPflow to `target`), follow_path (the K x 7 path as chained ruckig segments),
-grasp_line (line to `target`, close, line to `retreat`), hold (brake and stay). The status reason
+grasp_line (line to `target`, close, line to `retreat`; with the command's `grasp_width` the close
+starts on the line's last stretch, `GraspLineConfig.close_early_margin_m`), hold (brake and stay).
+The status reason
 reads "<mode>:<phase>", e.g. "grasp_line:closing", "grasp_line:done", "track_pose:reached", or
 the stop reason when stopped.
 """
@@ -116,6 +118,9 @@ class Controller:
         self._grasp_key: object = None
         self._grasp: GraspPlan | None = None
         self._close_started_t = 0.0
+        self._close_lead_s: float | None = None  # close this long before the grasp line ends
+        self._close_sent = False
+        self._retreat_from_here = False
         self._width_hist: list[tuple[float, float]] = []
         self._last_rmp_t = -np.inf
         self._gripper_out: list[GripperRequest] = []
@@ -219,11 +224,16 @@ class Controller:
             key = cmd.grasp_id if cmd.grasp_id is not None else (cmd.target.position, cmd.target.quaternion)
             same = key == self._grasp_key and self.mode == "grasp_line"
             finished = same and self.phase in ("done", "failed")
-            if same and resumed and self.phase in ("closing", "retreating"):
+            if same and resumed and (self.phase in ("closing", "retreating") or self._close_sent):
                 # Resumed after a stop with the fingers closing or closed: never approach (and
                 # push into the hand) again; finish closing, or retreat from where the arm is.
                 if self.phase == "retreating":
                     self._resume_retreat(cmd)
+                elif self.phase == "moving":  # stopped after the early close began, short of the end
+                    self._set_mode("grasp_line", "closing")
+                    self._width_hist = []
+                    self._ref = _Brake("closing")
+                    self._retreat_from_here = True  # the planned retreat starts at the line's end
                 return
             if (changed or key != self._grasp_key) and not finished:
                 self._grasp_key = key
@@ -239,8 +249,29 @@ class Controller:
                 if self._gripper_action != "open" and self.measured.gripper_width < _GRIPPER_OPEN - 0.005:
                     self._gripper_out.append(GripperRequest("move", _GRIPPER_OPEN, self.cfg.grasp.close_speed))
                 self._gripper_action = "open"
+                self._close_sent = self._retreat_from_here = False
+                self._close_lead_s = self._early_close_lead(cmd.grasp_width)
                 self._set_mode("grasp_line", "moving")
                 self._ref = _Follow(plan.approach, t0)
+
+    def _early_close_lead(self, grasp_width: float | None) -> float | None:
+        """How long before the approach line ends the fingers start closing: the time they take
+        from open to the grasp's width plus `close_early_margin_m` (None: close after the line).
+        HandoverSim's giver lets go 0.1 s after the object first touches the pads or the palm,
+        and closing from open takes up to 0.4 s: fingers that start at the line's end are still
+        open when a floppy cloth or an unseen end touches first."""
+        g = self.cfg.grasp
+        if g.close_early_margin_m is None or grasp_width is None:
+            return None
+        travel = _GRIPPER_OPEN - (grasp_width + g.close_early_margin_m)
+        return float(np.clip(travel / g.close_speed, 0.0, g.close_early_max_s))
+
+    def _send_close(self) -> None:
+        g = self.cfg.grasp
+        self._close_sent = True
+        self._close_started_t = self.t
+        self._gripper_action = "close"
+        self._gripper_out.append(GripperRequest("grasp", g.close_width, g.close_speed, g.close_force))
 
     def _resume_retreat(self, cmd: m.MotionCommand) -> None:
         t0, sp = self._snapshot
@@ -342,13 +373,17 @@ class Controller:
             return
         g = self.cfg.grasp
         ref = self._ref
-        if self.phase == "moving" and isinstance(ref, _Follow) and self.t - ref.t0 >= ref.chain.duration:
-            self.phase = "closing"
-            self._close_started_t = self.t
-            self._width_hist = []
-            self._gripper_action = "close"
-            self._gripper_out.append(GripperRequest("grasp", g.close_width, g.close_speed, g.close_force))
-            self._ref = _Brake("closing")
+        if self.phase == "moving" and isinstance(ref, _Follow):
+            left = ref.chain.duration - (self.t - ref.t0)
+            if not self._close_sent and self._close_lead_s is not None and left <= self._close_lead_s:
+                self._send_close()  # the fingers reach the object as the line ends
+                self.counters["early_close"] += 1
+            if left <= 0.0:
+                self.phase = "closing"
+                if not self._close_sent:
+                    self._send_close()
+                self._width_hist = []
+                self._ref = _Brake("closing")
         elif self.phase == "closing":
             self._ref = _Brake("closing")
             self._width_hist.append((self.t, self.measured.gripper_width))
@@ -363,7 +398,10 @@ class Controller:
                        and max(widths) - min(widths) < 0.001)
             if settled or elapsed >= g.close_timeout_s:
                 self.phase = "retreating"
-                self._ref = _Follow(plan.retreat, self.t)
+                if self._retreat_from_here and self._cmd is not None and self._cmd.retreat is not None:
+                    self._resume_retreat(self._cmd)
+                else:
+                    self._ref = _Follow(plan.retreat, self.t)
         elif self.phase == "retreating" and isinstance(ref, _Follow) and self.t - ref.t0 >= ref.chain.duration:
             self.phase = "done"
             self._ref = _Brake("done")

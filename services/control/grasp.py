@@ -11,6 +11,11 @@ grasp (the planner already moved `target` forward). Here that is:
 3. both as chained state-to-state ruckig segments (`trajectory.plan_through`): community ruckig
    has no intermediate waypoints.
 
+The close is the controller's (`Controller._grasp_progress`): given the grasp's width it starts
+while the arm is still on the line, timed so the fingers are `close_early_margin_m` wider than
+the width when the line ends (the paper closes after arriving; HandoverSim's giver lets go 0.1 s
+after a first touch, and the fingers take up to 0.4 s from open).
+
 Both lines are planned before the arm moves, so an unreachable line is refused up front.
 Between the IK'd points the hand leaves the line by at most a millimetre or so (the segments
 interpolate in joint space over `step_m`); tests/control/test_controller.py measures it.

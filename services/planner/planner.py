@@ -94,6 +94,7 @@ class Latched:
     pushed: np.ndarray
     standoff: np.ndarray
     grasp: np.ndarray  # (4, 4) the hand pose at closing, before the push
+    width: float | None = None  # what grasping last measured between the pads (control closes early to it)
 
 
 @dataclass(frozen=True)
@@ -248,7 +249,9 @@ class Planner:
                                                    cfg.push_finger_margin_m)
                 pushed = limit_push_at_palm(sel.grasp, pushed, np.asarray(clouds.palm.position),
                                             cfg.push_giver_palm_clearance_m)
-            self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, pushed, sel.standoff, sel.grasp)
+            track = self._tracks.get(sel.grasp_id)
+            width = min(track.width, 0.08) if track is not None and track.width > 0.0 else None
+            self.latched = Latched(sel.grasp_id, sel.flipped, sel.score, pushed, sel.standoff, sel.grasp, width)
 
         command = self._command(now_ns, decision, sel, clouds, obstacles, np.concatenate([hand, arm]), T_hand)
         status = self._status(now_ns, decision, sel)
@@ -477,7 +480,7 @@ class Planner:
     def _command(self, now_ns, decision: Decision, sel, clouds, obstacles, keep_clear, T_hand) -> m.MotionCommand:
         """keep_clear: every hand point and the forearm (the clear pose keeps away from them)."""
         cfg, intent = self.config, decision.intent
-        mode, target, retreat, path, grasp_id = intent.mode, None, None, None, None
+        mode, target, retreat, path, grasp_id, width = intent.mode, None, None, None, None, None
         if intent.target == "standoff" and sel is not None and sel.found:
             target, grasp_id = sel.standoff, sel.grasp_id
             if sel.path_kind == HELD and self._follow is not None and self._follow[0] == sel.key:
@@ -495,6 +498,7 @@ class Planner:
                 self._follow = None
         elif intent.target == "grasp" and self.latched is not None:
             target, retreat, grasp_id = self.latched.pushed, self.latched.standoff, self.latched.grasp_id
+            width = self.latched.width
         elif intent.target == "retreat" and self.latched is not None:
             target, grasp_id = self.latched.standoff, self.latched.grasp_id
         elif intent.target == "clear" and clouds is not None:
@@ -526,6 +530,7 @@ class Planner:
             obstacles=obstacles if len(obstacles) else None,
             deadline_ns=now_ns + int(cfg.command_deadline_s * 1e9),
             grasp_id=grasp_id,
+            grasp_width=width if mode == "grasp_line" else None,
         )
 
     def _status(self, now_ns, decision: Decision, sel) -> m.TaskStatus | None:

@@ -6,6 +6,7 @@ import pytest
 from common import messages as m
 from common.geometry import matrix_to_pose
 from common.robot.limits import PANDA
+from services.control.config import ControlConfig
 from services.control.controller import Controller
 from services.control.trajectory import check_stream
 from tests.control.harness import DT, Arm, command, every, track
@@ -171,6 +172,91 @@ def test_grasp_line_moves_straight_closes_and_retreats():
     assert np.max(np.linalg.norm(off, axis=1)) < 0.003
     assert np.linalg.norm(hand_pos[phases.index("closing")] - T_grasp[:3, 3]) < 0.003
     assert np.linalg.norm(hand_pos[-1] - T_retreat[:3, 3]) < 0.003
+    _stream_ok(arm)
+
+
+def _early_closing() -> Controller:
+    cfg = ControlConfig()
+    cfg.grasp.close_early_margin_m = 0.01
+    return Controller(cfg)
+
+
+def _grasp_line_close_time(grasp_width, early: bool = True):
+    """Run a 12 cm grasp line; (hand's distance to the grasp when the close was requested, the
+    time from that request to the line's end, and the phases seen)."""
+    c = _early_closing() if early else fresh()
+    arm = Arm(c)
+    T_start = c.kin.fk(PANDA.q_home, "hand")
+    T_grasp = T_start.copy()
+    T_grasp[:3, 3] += T_start[:3, 2] * 0.12
+
+    def commander(a, now):
+        return command("grasp_line", now, target=matrix_to_pose(T_grasp), retreat=matrix_to_pose(T_start),
+                       grasp_id=7, grasp_width=grasp_width) if a.i % 25 == 0 else None
+
+    asked = None
+    phases = []
+    for i in range(int(4.0 / DT)):
+        arm.tick(commander)
+        if any(g.action == "grasp" for g in c.take_gripper_requests()) and asked is None:
+            asked = (i, float(np.linalg.norm(c.kin.fk(arm.q, "hand")[:3, 3] - T_grasp[:3, 3])))
+        phases.append(c.phase)
+    end = phases.index("closing")
+    _stream_ok(arm)
+    return asked[1], (end - asked[0]) * DT, phases
+
+
+def test_grasp_line_starts_closing_early_by_the_grasp_width():
+    # a 2 cm object: the fingers travel 8 - 2 - 1 (margin) = 5 cm at 0.2 m/s, 0.25 s before the end
+    d_early, lead, phases = _grasp_line_close_time(0.02)
+    assert lead == pytest.approx(0.25, abs=2 * DT)
+    assert 0.0 < d_early < 0.06  # on the line's last stretch, not at its start
+    assert phases[-1] == "done"
+    # no width: the paper's order, closing once the line has ended
+    d_late, lead, _ = _grasp_line_close_time(None)
+    assert lead == pytest.approx(0.0, abs=2 * DT) and d_late < 0.003
+    # an object filling the opening: nothing to gain, closes at the end
+    _, lead, _ = _grasp_line_close_time(0.075)
+    assert lead == pytest.approx(0.0, abs=2 * DT)
+    # off by default
+    _, lead, _ = _grasp_line_close_time(0.02, early=False)
+    assert lead == pytest.approx(0.0, abs=2 * DT)
+
+
+def test_grasp_line_stopped_after_the_early_close_does_not_approach_again():
+    c = _early_closing()
+    arm = Arm(c)
+    T_start = c.kin.fk(PANDA.q_home, "hand")
+    T_grasp = T_start.copy()
+    T_grasp[:3, 3] += T_start[:3, 2] * 0.12
+
+    def commander(a, now):
+        if a.i % 25:
+            return None
+        return command("grasp_line", now, target=matrix_to_pose(T_grasp), retreat=matrix_to_pose(T_start),
+                       grasp_id=4, grasp_width=0.005)
+
+    def dist_to_grasp():
+        return float(np.linalg.norm(c.kin.fk(arm.q, "hand")[:3, 3] - T_grasp[:3, 3]))
+
+    for _ in range(int(4.0 / DT)):  # until the fingers start closing, the line not yet done
+        arm.tick(commander)
+        if any(g.action == "grasp" for g in c.take_gripper_requests()):
+            break
+    assert c.phase == "moving" and dist_to_grasp() > 0.005
+    arm.run_for(1.0)  # the planner goes quiet: watchdog stop
+    assert c.safety.stop is not None and c.safety.stop.code == "command_timeout"
+    d_stop = dist_to_grasp()
+    phases, dists = [], []
+    for _ in range(int(4.0 / DT)):
+        arm.tick(commander)
+        phases.append(c.phase)
+        dists.append(dist_to_grasp())
+        if c.phase == "done":
+            break
+    order = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert order[-3:] == ["closing", "retreating", "done"], order
+    assert min(dists) >= d_stop - 1e-3  # it never went on toward the object
     _stream_ok(arm)
 
 
