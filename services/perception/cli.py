@@ -78,7 +78,7 @@ def _train(args: argparse.Namespace) -> int:
     res = train(data, args.output, arch=args.arch, steps=args.steps, batch=args.batch, lr=args.lr,
                 seed=args.seed, device=args.device, threads=args.threads, crop=args.crop,
                 distractors=args.distractors, init=args.init, held=args.held,
-                held_skin=args.held_skin)
+                held_skin=args.held_skin, held_smooth=args.held_smooth)
     out = {"model": str(args.output), "arch": args.arch, "steps": res.steps, "seconds": round(time.perf_counter() - t, 1),
            "first_loss": round(res.losses[0], 4), "final_loss": round(sum(res.losses[-20:]) / len(res.losses[-20:]), 4),
            "val": res.val.as_dict() if res.val else None}
@@ -191,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--held-skin", type=float, default=0.0,
                     help="share of the held objects pasted in the image's own hand colour, so that colour alone "
                          "does not tell hand from object (0 = off)")
+    tp.add_argument("--held-smooth", type=float, default=0.0,
+                    help="share of the other held objects drawn without grain, as the sim renders objects, so "
+                         "grain alone does not tell a paste from a smooth white bottle (0 = off)")
     tp.add_argument("--init", type=Path, metavar="MODEL.pt", help="fine-tune this checkpoint instead of starting from scratch")
     tp.add_argument("--crop", type=int, default=0, help="train on random windows of this side (multiple of 32; 0 = whole images)")
     tp.set_defaults(func=_train)

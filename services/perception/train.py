@@ -89,7 +89,8 @@ def _paste_distractors(rng: np.random.Generator, img: np.ndarray, mask: np.ndarr
     mask[on] = 0
 
 
-def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, skin: float = 0.0) -> bool:
+def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, skin: float = 0.0,
+                smooth: float = 0.0) -> bool:
     """Paste an object as a hand holds it, in place: a box or a bottle (rotated rectangle or
     ellipse, about a palm's size) centred on a hand pixel near the hand's middle, with the hand
     in front of it on one side of a line through it (fingers curled over its near face) and
@@ -100,8 +101,10 @@ def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, ski
     image's own hand colour instead (the median of its hand pixels, 15 % either way): a banana
     or a cream bottle in a hand of like colour was called hand (the mayo bottle's cream is the
     sim's lightest skin tones), and an object of the hand's own colour leaves the net only the
-    shape and shading to go by; it is as smooth as the hand (no grain). False (nothing pasted)
-    when the image shows no hand.
+    shape and shading to go by; it is as smooth as the hand (no grain). With probability
+    ``smooth`` an object of the other colours is as smooth too: the sim renders its objects
+    without grain, so grain alone would tell a paste from the white bottle. False (nothing
+    pasted) when the image shows no hand.
     """
     rows, cols = np.nonzero(mask)
     if len(rows) < 30:
@@ -136,20 +139,22 @@ def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, ski
         colour = rng.uniform(190, 255) * np.array([1.0, *rng.uniform(0.85, 1.0, 2)])[rng.permutation(3)]
     else:
         colour = rng.integers(0, 256, 3).astype(np.float64)
+    if noise > 4.0 and smooth > 0 and rng.random() < smooth:  # no draw when off, as for skin
+        noise = float(rng.uniform(0.0, 4.0))
     img[on] = _shade(rng, on, c, a, np.clip(colour, 0, 255), noise)
     mask[on] = 0
     return True
 
 
 def _augment(rng: np.random.Generator, x, y, crop: int = 0, distractors: float = 0.0, held: float = 0.0,
-             held_skin: float = 0.0):
+             held_skin: float = 0.0, held_smooth: float = 0.0):
     import torch
 
     if distractors > 0 or held > 0:
         xs, ys = x.permute(0, 2, 3, 1).numpy().copy(), y[:, 0].numpy().copy()
         for i in range(len(xs)):
             if rng.random() < held:
-                _paste_held(rng, xs[i], ys[i], held_skin)
+                _paste_held(rng, xs[i], ys[i], held_skin, held_smooth)
             if rng.random() < distractors:
                 _paste_distractors(rng, xs[i], ys[i])
         x, y = torch.from_numpy(xs).permute(0, 3, 1, 2).contiguous(), torch.from_numpy(ys)[:, None]
@@ -185,6 +190,7 @@ def train(
     init: Path | None = None,
     held: float = 0.0,
     held_skin: float = 0.0,
+    held_smooth: float = 0.0,
 ) -> TrainResult:
     """Train a `HandSegNet` on ``data`` for ``steps`` batches; save to ``out`` (when given).
 
@@ -192,7 +198,7 @@ def train(
     and the saved input size stay the dataset's full size. ``distractors`` is the share of
     images that get pasted not-hand shapes (`_paste_distractors`), ``held`` the share that get an
 object pasted as if held in the hand (`_paste_held`), ``held_skin`` the share of those in the
-hand's own colour. ``init`` fine-tunes a
+hand's own colour, ``held_smooth`` the share of the others drawn without grain. ``init`` fine-tunes a
     checkpoint of the same architecture instead of starting from scratch.
     """
     import torch
@@ -230,7 +236,8 @@ hand's own colour. ``init`` fine-tunes a
     running = None
     for step in bar:
         idx = rng.choice(train_idx, size=min(batch, len(train_idx)), replace=len(train_idx) < batch)
-        x, y = _augment(rng, images[idx].float(), masks[idx], crop, distractors, held, held_skin)
+        x, y = _augment(rng, images[idx].float(), masks[idx], crop, distractors, held, held_skin,
+                        held_smooth)
         x, y = x.to(dev), y.to(dev)
         model.train()
         logits = model(x)
@@ -255,7 +262,7 @@ hand's own colour. ``init`` fine-tunes a
         res.val = seg_metrics(pred, data.masks[val_idx])
     if out is not None:
         info = {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "crop": crop, "threads": threads, "distractors": distractors, "held": held,
-                "held_skin": held_skin,
+                "held_skin": held_skin, "held_smooth": held_smooth,
                 "init": str(init) if init else None, "train_images": int(len(train_idx)),
                 "seconds": round(res.seconds, 1), "final_loss": float(np.mean(res.losses[-20:])),
                 "dataset": data.meta, "val": res.val.as_dict() if res.val else None}

@@ -147,3 +147,28 @@ def test_a_held_object_in_the_hands_own_colour_takes_that_colour():
         ratio = (med / med.sum()) / (skin / skin.sum())
         assert np.all(np.abs(ratio - 1.0) < 0.15), (med, skin)
         assert not (painted & (mask > 0)).any()
+
+
+def test_held_objects_drawn_smooth_lack_the_grain_of_the_others():
+    """``smooth=1``: pastes are as grain-free as the sim's rendered objects, so grain is no cue;
+    ``smooth=0`` keeps the grain (and draws nothing more: earlier trainings replay)."""
+    from services.perception.train import _paste_held
+
+    hand = np.zeros((160, 160), np.uint8)
+    hand[60:110, 55:105] = 1
+    skin = np.array((90, 60, 40), np.uint8)
+
+    def grain(smooth: float, seed: int) -> float:
+        rng = np.random.default_rng(seed)
+        img = np.zeros((160, 160, 3), np.uint8)
+        img[hand > 0] = skin
+        mask = hand.copy()
+        assert _paste_held(rng, img, mask, smooth=smooth)
+        obj = (hand > 0) & (mask == 0)
+        both = obj[:, 1:] & obj[:, :-1]  # horizontal neighbours inside the paste
+        d = img[:, 1:].astype(float) - img[:, :-1].astype(float)
+        return float(np.std(d[both]))
+
+    rough = [grain(0.0, s) for s in range(8)]
+    smooth = [grain(1.0, s) for s in range(8)]
+    assert min(rough) > 10.0 and max(smooth) < 7.0, (rough, smooth)
