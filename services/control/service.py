@@ -96,7 +96,12 @@ class ControlService(Service):
         return True
 
     def _restart(self, counter: str, message: str) -> None:
+        old = self.controller
         self.controller = self._new_controller()
+        if old.safety.estop_engaged:
+            # an engaged e-stop outlives the world: only a release on control/estop ends it
+            self.controller.on_estop(m.Estop(header=m.Header(stamp_ns=0), engage=True,
+                                             reason="engaged before a new sim world"), 0)
         self._prev_stamp = None
         self._last_src = None
         self._last_step_ns = None

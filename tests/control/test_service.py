@@ -231,3 +231,42 @@ def test_a_new_sim_world_gets_no_setpoint_from_the_old_one(bus, start_service):
         assert proc.alive()
     finally:
         driver.close()
+
+
+def test_an_engaged_estop_outlives_a_new_sim_world(bus, start_service):
+    """Control restarts its controller on a new sim world; an e-stop engaged before it must
+    still hold the new world's arm until it is released."""
+    driver = FakeDriver(bus, sim_clock=True)
+    try:
+        statuses = bus.subscribe("control/status", m.ControlStatus, queue=64)
+        cmd_pub = bus.publisher("planner/command", m.MotionCommand)
+        estop_pub = bus.publisher("control/estop", m.Estop)
+        proc = start_service("services.control.service", "--sim-time")
+        assert wait_for(lambda: statuses.latest() is not None, 30), proc.log()
+        T = driver.kin.fk(PANDA.q_home, "hand")
+        T[:3, 3] += [0.15, 0.25, -0.15]
+
+        def send(seconds):
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                now = driver.now_ns()
+                cmd_pub.put(m.MotionCommand(header=m.Header(stamp_ns=now), mode="track_pose",
+                                            target=matrix_to_pose(T), deadline_ns=now + 200_000_000))
+                time.sleep(0.05)
+
+        estop_pub.put(m.Estop(header=m.Header(stamp_ns=driver.now_ns()), engage=True, reason="test"))
+        assert wait_for(lambda: (s := statuses.latest()) and s.state == "estop", 15), proc.log()
+        driver.new_world()
+        send(1.5)
+        with driver.lock:
+            still = float(np.max(np.abs(driver.q - PANDA.q_home)))
+        assert still < 1e-3, proc.log()  # fresh commands in the new world did not move it
+        assert wait_for(lambda: (s := statuses.latest()) and s.state == "estop", 15), proc.log()
+        estop_pub.put(m.Estop(header=m.Header(stamp_ns=driver.now_ns()), engage=False, reason="test"))
+        send(1.5)
+        with driver.lock:
+            moved = float(np.max(np.abs(driver.q - PANDA.q_home)))
+        assert moved > 0.05, proc.log()  # released: a fresh command moves it again
+        assert proc.alive()
+    finally:
+        driver.close()
