@@ -111,7 +111,8 @@ class GraspLineConfig(_Cfg):
                     "(MotionCommand.grasp_width) when the line ends (ours: HandoverSim's giver lets go 0.1 s after "
                     "the pads or the palm first touch the object, and closing from open takes 0.3-0.4 s; with 0.01, "
                     "four runs of 24 Dec: household 38 of 52 against 39, systematic seed 0 11 of 15 against 13, a "
-                    "finger reaching a banana and a cereal box before the line ended pushed them off the pads)")
+                    "finger reaching a banana and a cereal box before the line ended pushed them off the pads, and fingers "
+                    "stopped on the mayo bottle while the arm still moved dragged a pad onto the giver's thumb)")
     close_early_max_s: float = Field(default=0.4, ge=0, description="the earliest the fingers start closing before the line ends (s)")
     close_timeout_s: float = Field(default=1.5, gt=0, description="time allowed for the fingers to close before retreating anyway")
     settle_s: float = Field(default=0.3, ge=0, description="finger width must stay still this long to count as closed")
