@@ -268,6 +268,23 @@ def make_clock(bus: Bus, sim_time: bool) -> Clock:
     return clock
 
 
+# A zenoh session's close can block for seconds (its close timeout is 10 s, e.g. with a peer
+# link in trouble); a stopping daemon has about 1 s (systemd, the supervisor) and nothing of
+# ours is left to flush by then, so the close gets this long and the process ends anyway.
+BUS_CLOSE_TIMEOUT_S = 2.0
+
+
+def _close_bus(bus: Bus, timeout_s: float) -> None:
+    t0 = time.monotonic()
+    done = threading.Thread(target=bus.close, daemon=True, name="bus-close")
+    done.start()
+    done.join(timeout_s)
+    if done.is_alive():
+        log.warning("the bus session did not close in %.1f s; exiting without it (peers see the link drop)", timeout_s)
+    elif time.monotonic() - t0 > 0.5:
+        log.info("the bus session closed in %.2f s", time.monotonic() - t0)
+
+
 def run_service(
     service_cls: type[Service],
     argv: list[str] | None = None,
@@ -295,11 +312,14 @@ def run_service(
     except HandoverError as exc:
         print(f"handover-{service_cls.name}: {exc}", file=sys.stderr)
         return 2
-    with bus:
+    stop_asked: list[float] = []
+    try:
         clock = make_clock(bus, config.sim_time)
         service = service_cls(config, bus, clock)
 
         def on_signal(signum, frame):  # noqa: ARG001
+            if not stop_asked:
+                stop_asked.append(time.monotonic())
             service.stop_event.set()
 
         signal.signal(signal.SIGINT, on_signal)
@@ -310,6 +330,10 @@ def run_service(
         except HandoverError as exc:
             log.error("%s", exc)
             code = 1
+        if stop_asked:
+            log.info("stopping: loop and teardown done in %.2f s", time.monotonic() - stop_asked[0])
+    finally:
+        _close_bus(bus, BUS_CLOSE_TIMEOUT_S)
     # The service has torn down and the session is closed. What is left is the interpreter's own
     # teardown, a garbage collection of every module (torch, MuJoCo, the caches) that took 2-3 s
     # for perception under load, past the 1 s a stopping daemon has (systemd, the supervisor).

@@ -67,3 +67,24 @@ def test_bad_config_is_a_clear_error(zenoh_config_file, cell):
     out = subprocess.run([sys.executable, "-c", DAEMON, "--set", "rate_hz=-3"], capture_output=True, text=True,
                          timeout=30)
     assert out.returncode == 2 and "rate_hz" in out.stderr
+
+
+def test_a_bus_close_that_hangs_does_not_hold_a_stopping_daemon(caplog):
+    """zenoh's session close can block for seconds; the daemon waits a bounded time and says so."""
+    import threading
+
+    from common.service import _close_bus
+
+    release, finished = threading.Event(), threading.Event()
+
+    class StuckBus:
+        def close(self):
+            release.wait(30.0)
+            finished.set()
+
+    with caplog.at_level("WARNING"):
+        _close_bus(StuckBus(), 0.3)
+    closed_before_return = finished.is_set()
+    release.set()
+    assert not closed_before_return  # it returned while the close still hung
+    assert "did not close" in caplog.text

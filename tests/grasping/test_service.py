@@ -99,4 +99,4 @@ def test_service_publishes_grasps_and_counts_bad_clouds(bus, start_service):
     msg = metrics.latest()
     assert msg.counters["rejected"] >= 2
     assert svc.alive()
-    assert svc.stop() == 0
+    assert svc.stop() == 0, svc.log()[-4000:]

@@ -92,7 +92,7 @@ def test_publishes_and_obeys(bus, start_service):
     q_stop = state.latest().q.copy()
     assert wait_for(lambda: np.allclose(state.latest().q, q_stop, atol=0.02) and np.abs(state.latest().dq).max() < 0.01,
                     timeout=20)
-    assert sim.stop() == 0
+    assert sim.stop() == 0, sim.log()[-4000:]
 
 
 def test_runs_n_episodes_then_exits(bus, start_service):
@@ -115,7 +115,7 @@ def test_runs_without_the_camera(bus, start_service):
                         "--set", "camera.enabled=false", "--set", "body.latency_s=0.05")
     assert wait_for(lambda: state.received > 50 and body.received > 3, timeout=60), sim.log()
     assert rgbd.received == 0
-    assert sim.stop() == 0
+    assert sim.stop() == 0, sim.log()[-4000:]
 
 
 def test_first_episode_waits_for_the_named_services(bus, start_service):
@@ -133,4 +133,4 @@ def test_first_episode_waits_for_the_named_services(bus, start_service):
     ev = wait_for(episode.latest, timeout=30)
     assert ev is not None and ev.event == "start", sim.log()
     assert wait_for(lambda: state.received > 10, timeout=30), sim.log()
-    assert sim.stop() == 0
+    assert sim.stop() == 0, sim.log()[-4000:]
