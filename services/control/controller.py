@@ -17,9 +17,9 @@ runs on the service thread never sees half of one.
 
 Mode semantics (common/messages.py, MotionCommand): home (RMPflow to the home configuration),
 track_pose (RMPflow to `target`), follow_path (the K x 7 path as chained ruckig segments),
-grasp_line (line to `target`, close, line to `retreat`; with the command's `grasp_width` the close
-starts on the line's last stretch, `GraspLineConfig.close_early_margin_m`), hold (brake and stay).
-The status reason
+grasp_line (line to `target`, close, line to `retreat`; opt-in, `GraspLineConfig.close_early_margin_m`:
+the close starts on the line's last stretch, timed by the command's `grasp_width`), hold (brake
+and stay). The status reason
 reads "<mode>:<phase>", e.g. "grasp_line:closing", "grasp_line:done", "track_pose:reached", or
 the stop reason when stopped.
 """
@@ -256,10 +256,11 @@ class Controller:
 
     def _early_close_lead(self, grasp_width: float | None) -> float | None:
         """How long before the approach line ends the fingers start closing: the time they take
-        from open to the grasp's width plus `close_early_margin_m` (None: close after the line).
-        HandoverSim's giver lets go 0.1 s after the object first touches the pads or the palm,
-        and closing from open takes up to 0.4 s: fingers that start at the line's end are still
-        open when a floppy cloth or an unseen end touches first."""
+        from open to the grasp's width plus `close_early_margin_m` (None, the default: close
+        after the line). HandoverSim's giver lets go 0.1 s after the object first touches the
+        pads or the palm, and closing from open takes up to 0.4 s; but a finger that touches
+        before the arm stops pushes the object off the pads, and grasping's width (the seen
+        extent) is too short to time it by: off by default (the config's description)."""
         g = self.cfg.grasp
         if g.close_early_margin_m is None or grasp_width is None:
             return None

@@ -11,10 +11,9 @@ grasp (the planner already moved `target` forward). Here that is:
 3. both as chained state-to-state ruckig segments (`trajectory.plan_through`): community ruckig
    has no intermediate waypoints.
 
-The close is the controller's (`Controller._grasp_progress`): given the grasp's width it starts
-while the arm is still on the line, timed so the fingers are `close_early_margin_m` wider than
-the width when the line ends (the paper closes after arriving; HandoverSim's giver lets go 0.1 s
-after a first touch, and the fingers take up to 0.4 s from open).
+The close is the controller's (`Controller._grasp_progress`), once the line has ended, as in
+the paper; opt-in (`close_early_margin_m`), it starts while the arm is still on the line, timed
+by the grasp's width (measured worse: services/control/config.py).
 
 Both lines are planned before the arm moves, so an unreachable line is refused up front.
 Between the IK'd points the hand leaves the line by at most a millimetre or so (the segments
