@@ -119,3 +119,28 @@ class TurnDetector:
 
     def turning(self, now_ns: int) -> bool:
         return self._turned_ns is not None and now_ns - self._turned_ns <= self.hold_ns
+
+
+def hand_cloud_axis(points: np.ndarray, previous: np.ndarray | None = None, min_points: int = 50,
+                    max_points: int = 600) -> np.ndarray | None:
+    """The principal axis (unit, (3,)) of the hand cloud, or None with fewer than ``min_points``.
+
+    The hand and the forearm stub inside the crop are longer than they are wide, so the axis
+    follows the forearm's direction as the giver turns the object, from the camera's frames
+    rather than the body tracker's keypoints. An axis has no sign: it is turned to agree with
+    ``previous`` (else its largest component is made positive), so that averages over frames
+    in `TurnDetector` mean something. A fixed stride thins large clouds (no randomness).
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) < min_points:
+        return None
+    pts = pts[:: max(1, len(pts) // max_points)]
+    centred = pts - pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    axis = vt[0]
+    if previous is not None:
+        if float(axis @ np.asarray(previous, dtype=np.float64)) < 0.0:
+            axis = -axis
+    elif axis[int(np.argmax(np.abs(axis)))] < 0.0:
+        axis = -axis
+    return axis

@@ -36,6 +36,7 @@ from common.geometry import matrix_to_pose, pose_to_matrix
 from common.robot.gripper import HAND_TCP_OFFSET
 from common.robot.paths import densify
 from services.planner.config import PlannerConfig
+from services.planner.giver_motion import hand_cloud_axis
 from services.planner.checks import RobotChecker
 from services.planner.obstacles import (
     check_points,
@@ -137,6 +138,7 @@ class Planner:
         self.selection: Selection | None = None
         self.latched: Latched | None = None
         self._last_status: tuple | None = None
+        self._hand_axis: np.ndarray | None = None  # the hand cloud's last principal axis (its sign)
         # the joint path control follows while the straight line is blocked (a detour or an RRT),
         # or while RMPflow's approach has stalled (`progress.py`): (key, path)
         self._follow: tuple[tuple[int, bool], np.ndarray] | None = None
@@ -464,12 +466,17 @@ class Planner:
                 self.metrics.count("line_unreachable_here")
         palm = None if clouds is None else clouds.palm.position
         elbow = None if clouds is None else elbow_direction(clouds)
+        hand_axis = None
+        if clouds is not None and self.config.task.turn_cloud_angle_deg > 0:
+            hand_axis = hand_cloud_axis(np.asarray(clouds.hand_points), self._hand_axis)
+            self._hand_axis = hand_axis
         return Observation(
             line_reachable=line_reachable,
             now_ns=now_ns, robot_fresh=fresh["robot"], vision_fresh=vision_fresh, hand_visible=hand_visible,
             palm_position=palm, palm_stamp_ns=None if clouds is None else clouds.header.stamp_ns,
             palm_axis=None if clouds is None else tuple(pose_to_matrix(clouds.palm)[:3, 0]),
             elbow_axis=None if elbow is None else tuple(elbow),
+            hand_axis=None if hand_axis is None else tuple(hand_axis),
             has_grasp=sel is not None and sel.found,
             standoff_pos_err_m=s_err, standoff_rot_err_rad=r_err, retreat_err_m=retreat_err,
             drop_err_m=drop_err, home_err_rad=home_err,

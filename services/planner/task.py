@@ -31,7 +31,8 @@ Choices written down here (the paper is silent on them):
   position says nothing here: it stays put while the arm turns about it. Where the tracker
   gives the elbow, the same test runs on the elbow-to-palm line too, at ``turn_elbow_angle_deg``
   over ``turn_elbow_recent_s`` (its baseline is four times the wrist's), and either detector
-  holds the approach off. A grasp does not start while turning either, even with the arm at
+  holds the approach off (opt-in, ``turn_cloud_angle_deg``: also the hand cloud's principal
+  axis, from the RGBD frames). A grasp does not start while turning either, even with the arm at
   its standoff; one already started runs on (open loop, as the paper's).
 - Stale or future-stamped vision inputs (clouds, grasps) never start or continue an approach or
   a grasp: the robot holds where it is (`Pause`) while vision is stale (a dead camera or
@@ -84,6 +85,8 @@ class TaskParams:
     turn_hold_s: float = 0.5
     turn_elbow_angle_deg: float = 12.0
     turn_elbow_recent_s: float = 0.2
+    turn_cloud_angle_deg: float = 0.0
+    turn_cloud_recent_s: float = 0.2
     hand_lost_s: float = 0.5
     vision_lost_home_s: float = 3.0
     present_reach_m: float = 0.9
@@ -116,6 +119,7 @@ class Observation:
     palm_stamp_ns: int | None = None
     palm_axis: tuple[float, float, float] | None = None  # the palm frame's x: wrist to palm, along the forearm
     elbow_axis: tuple[float, float, float] | None = None  # elbow to palm, where the tracker gave the elbow
+    hand_axis: tuple[float, float, float] | None = None  # the hand cloud's principal axis (`giver_motion.hand_cloud_axis`)
     has_grasp: bool = False
     standoff_pos_err_m: float | None = None
     standoff_rot_err_rad: float | None = None
@@ -410,6 +414,9 @@ class TaskModel:
         # angular noise, so a lower angle over fewer frames sees a turn sooner
         self.turn_elbow = TurnDetector(self.params.turn_elbow_angle_deg, self.params.turn_elbow_recent_s,
                                        self.params.turn_reference_s, self.params.turn_hold_s)
+        # and on the hand cloud's principal axis: from the RGBD frames, not the body tracker
+        self.turn_cloud = TurnDetector(self.params.turn_cloud_angle_deg, self.params.turn_cloud_recent_s,
+                                       self.params.turn_reference_s, self.params.turn_hold_s)
 
     def reset(self) -> None:
         """A new episode: forget attempts, latches and the palm history."""
@@ -418,7 +425,7 @@ class TaskModel:
 
     def _forget_motion(self) -> None:
         """The palm's and forearm's histories go (a new episode, or the hand lost)."""
-        for detector in (self.still, self.turn, self.turn_elbow):
+        for detector in (self.still, self.turn, self.turn_elbow, self.turn_cloud):
             detector.reset()
 
     def choose(self, w: World) -> Action:
@@ -444,6 +451,8 @@ class TaskModel:
                 self.turn.update(obs.palm_stamp_ns or now, obs.palm_axis)
             if obs.elbow_axis is not None:
                 self.turn_elbow.update(obs.palm_stamp_ns or now, obs.elbow_axis)
+            if obs.hand_axis is not None:
+                self.turn_cloud.update(obs.palm_stamp_ns or now, obs.hand_axis)
         vision_lost = False
         if obs.vision_fresh:
             hand_present = mem.hand_last_seen_ns is not None and now - mem.hand_last_seen_ns <= p.hand_lost_s * 1e9
@@ -515,7 +524,7 @@ class TaskModel:
             vision_lost=vision_lost,
             hand_present=hand_present,
             presented=mem.presented,
-            turning=self.turn.turning(obs.palm_stamp_ns or now) or self.turn_elbow.turning(obs.palm_stamp_ns or now),
+            turning=any(d.turning(obs.palm_stamp_ns or now) for d in (self.turn, self.turn_elbow, self.turn_cloud)),
             has_grasp=obs.has_grasp,
             at_standoff=at_standoff,
             gripper_open=gripper_open,

@@ -368,3 +368,41 @@ def test_the_robot_holds_off_while_the_giver_turns_the_object():
     s.run_until("approach", palm_axis=tuple(_axis(0)))
     for k in range(12):
         assert s.tick(palm_axis=tuple(_axis(min(90.0, 9.0 * (k + 1))))).action == "approach"
+
+
+def test_the_robot_holds_off_when_the_hand_cloud_turns_opt_in():
+    # the hand cloud's axis turns, the tracker's palm and elbow lines do not (they lag)
+    s = Sim(turn_cloud_angle_deg=12.0)
+    s.run_until("approach", palm_axis=tuple(_axis(0)), elbow_axis=tuple(_axis(0)), hand_axis=tuple(_axis(0)))
+    d = None
+    for k in range(6):
+        d = s.tick(palm_axis=tuple(_axis(0)), elbow_axis=tuple(_axis(0)),
+                   hand_axis=tuple(_axis(min(90.0, 12.0 * (k + 1)))))
+        if d.action == "hold_off":
+            break
+    assert d.action == "hold_off"
+    # off by default: the same turn changes nothing
+    s = Sim()
+    s.run_until("approach", palm_axis=tuple(_axis(0)), elbow_axis=tuple(_axis(0)), hand_axis=tuple(_axis(0)))
+    for k in range(6):
+        assert s.tick(palm_axis=tuple(_axis(0)), elbow_axis=tuple(_axis(0)),
+                      hand_axis=tuple(_axis(min(90.0, 12.0 * (k + 1))))).action == "approach"
+
+
+def test_the_hand_cloud_axis_follows_the_forearm_and_keeps_its_sign():
+    from services.planner.giver_motion import hand_cloud_axis
+
+    rng = np.random.default_rng(3)
+
+    def rod(deg):  # a hand and forearm stub: 16 cm long, 4 cm thick, along _axis(deg)
+        t = rng.uniform(-0.08, 0.08, (400, 1))
+        return np.array([0.6, 0.0, 0.4]) + t * _axis(deg) + rng.normal(0.0, 0.01, (400, 3))
+
+    prev = None
+    for deg in range(0, 100, 10):
+        a = hand_cloud_axis(rod(deg), prev)
+        assert np.degrees(np.arccos(min(1.0, abs(float(a @ _axis(deg)))))) < 5.0
+        if prev is not None:
+            assert float(a @ prev) > 0.0  # no flip from frame to frame
+        prev = a
+    assert hand_cloud_axis(rod(0)[:20]) is None  # too few points
