@@ -175,6 +175,26 @@ def test_grasp_line_moves_straight_closes_and_retreats():
     _stream_ok(arm)
 
 
+def _line_12cm(c: Controller, grasp_id: int, **kw):
+    """A grasp line 12 cm along the hand's approach axis from home, commanded every 25 states:
+    (arm, the start pose, the grasp pose, the commander, the hand's distance to the grasp)."""
+    arm = Arm(c)
+    T_start = c.kin.fk(PANDA.q_home, "hand")
+    T_grasp = T_start.copy()
+    T_grasp[:3, 3] += T_start[:3, 2] * 0.12
+
+    def commander(a, now):
+        if a.i % 25:
+            return None
+        return command("grasp_line", now, target=matrix_to_pose(T_grasp), retreat=matrix_to_pose(T_start),
+                       grasp_id=grasp_id, **kw)
+
+    def dist_to_grasp():
+        return float(np.linalg.norm(c.kin.fk(arm.q, "hand")[:3, 3] - T_grasp[:3, 3]))
+
+    return arm, T_start, T_grasp, commander, dist_to_grasp
+
+
 def _early_closing() -> Controller:
     cfg = ControlConfig()
     cfg.grasp.close_early_margin_m = 0.01
@@ -185,21 +205,13 @@ def _grasp_line_close_time(grasp_width, early: bool = True):
     """Run a 12 cm grasp line; (hand's distance to the grasp when the close was requested, the
     time from that request to the line's end, and the phases seen)."""
     c = _early_closing() if early else fresh()
-    arm = Arm(c)
-    T_start = c.kin.fk(PANDA.q_home, "hand")
-    T_grasp = T_start.copy()
-    T_grasp[:3, 3] += T_start[:3, 2] * 0.12
-
-    def commander(a, now):
-        return command("grasp_line", now, target=matrix_to_pose(T_grasp), retreat=matrix_to_pose(T_start),
-                       grasp_id=7, grasp_width=grasp_width) if a.i % 25 == 0 else None
-
+    arm, _, _, commander, dist_to_grasp = _line_12cm(c, 7, grasp_width=grasp_width)
     asked = None
     phases = []
     for i in range(int(4.0 / DT)):
         arm.tick(commander)
         if any(g.action == "grasp" for g in c.take_gripper_requests()) and asked is None:
-            asked = (i, float(np.linalg.norm(c.kin.fk(arm.q, "hand")[:3, 3] - T_grasp[:3, 3])))
+            asked = (i, dist_to_grasp())
         phases.append(c.phase)
     end = phases.index("closing")
     _stream_ok(arm)
@@ -225,19 +237,7 @@ def test_grasp_line_starts_closing_early_by_the_grasp_width():
 
 def test_grasp_line_stopped_after_the_early_close_does_not_approach_again():
     c = _early_closing()
-    arm = Arm(c)
-    T_start = c.kin.fk(PANDA.q_home, "hand")
-    T_grasp = T_start.copy()
-    T_grasp[:3, 3] += T_start[:3, 2] * 0.12
-
-    def commander(a, now):
-        if a.i % 25:
-            return None
-        return command("grasp_line", now, target=matrix_to_pose(T_grasp), retreat=matrix_to_pose(T_start),
-                       grasp_id=4, grasp_width=0.005)
-
-    def dist_to_grasp():
-        return float(np.linalg.norm(c.kin.fk(arm.q, "hand")[:3, 3] - T_grasp[:3, 3]))
+    arm, _, _, commander, dist_to_grasp = _line_12cm(c, 4, grasp_width=0.005)
 
     for _ in range(int(4.0 / DT)):  # until the fingers start closing, the line not yet done
         arm.tick(commander)
@@ -274,18 +274,7 @@ def test_unreachable_grasp_line_is_refused_before_moving():
 
 def test_grasp_line_resumed_during_retreat_does_not_approach_again():
     c = fresh()
-    arm = Arm(c)
-    T_start = c.kin.fk(PANDA.q_home, "hand")
-    T_grasp = T_start.copy()
-    T_grasp[:3, 3] += T_start[:3, 2] * 0.12
-
-    def commander(a, now):
-        if a.i % 25:
-            return None
-        return command("grasp_line", now, target=matrix_to_pose(T_grasp), retreat=matrix_to_pose(T_start), grasp_id=3)
-
-    def dist_to_grasp():
-        return float(np.linalg.norm(c.kin.fk(arm.q, "hand")[:3, 3] - T_grasp[:3, 3]))
+    arm, T_start, _, commander, dist_to_grasp = _line_12cm(c, 3)
 
     for _ in range(int(6.0 / DT)):  # until halfway back
         arm.tick(commander)
