@@ -208,7 +208,7 @@ class MotionCommand(Message):
       pushed forward), close the gripper, then retreat to ``retreat`` (the standoff).
     ``obstacles`` are the hand points (base frame) that control's collision policy avoids.
     ``grasp_width`` (grasp_line, v2): the width the object fills between the pads, as grasping
-    measured it; control starts closing before the line ends so the fingers are near it on arrival.
+    measured it; with control's opt-in early close it times the fingers' closing on the line.
     """
 
     SCHEMA_VERSION: ClassVar[int] = 2

@@ -130,17 +130,18 @@ def _paste_held(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray, ski
         t = rng.uniform(0, np.pi)
         side = (xx - c[0]) * np.cos(t) + (yy - c[1]) * np.sin(t) > rng.uniform(-0.5, 0.5) * a
         on &= ~(side & (mask > 0))
-    noise = 12.0
-    if skin > 0 and rng.random() < skin:  # no draw when off: the earlier trainings replay exactly
+    # no draw for skin or smooth when off: the earlier trainings replay exactly
+    skin_coloured = skin > 0 and rng.random() < skin
+    if skin_coloured:
         colour = np.median(img[mask > 0], axis=0) * rng.uniform(0.85, 1.15) * rng.uniform(0.95, 1.05, 3)
-        # smooth as the rendered hand is: a grain would tell it from the hand by texture alone
-        noise = float(rng.uniform(0.0, 4.0))
     elif rng.random() < 0.5:
         colour = rng.uniform(190, 255) * np.array([1.0, *rng.uniform(0.85, 1.0, 2)])[rng.permutation(3)]
     else:
         colour = rng.integers(0, 256, 3).astype(np.float64)
-    if noise > 4.0 and smooth > 0 and rng.random() < smooth:  # no draw when off, as for skin
-        noise = float(rng.uniform(0.0, 4.0))
+    # a hand-coloured paste is as smooth as the rendered hand (a grain would tell it from the
+    # hand by texture alone); the others are, with probability `smooth`, as the sim's objects
+    smooth_now = skin_coloured or (smooth > 0 and rng.random() < smooth)
+    noise = float(rng.uniform(0.0, 4.0)) if smooth_now else 12.0
     img[on] = _shade(rng, on, c, a, np.clip(colour, 0, 255), noise)
     mask[on] = 0
     return True
