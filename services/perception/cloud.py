@@ -349,6 +349,43 @@ def filled_labels(pixels: np.ndarray, is_hand: np.ndarray, filled_mask: np.ndarr
     return out
 
 
+def small_fragments(points: np.ndarray, voxel_m: float, min_voxels: int, max_share: float = 1.0,
+                    min_largest: int = 0) -> np.ndarray:
+    """(N,) bool: the points of every connected piece (``voxel_m`` cubes, 26-connected) with
+    fewer than ``min_voxels`` occupied voxels and fewer than ``max_share`` times the largest
+    piece's; the largest piece is never small, and nothing is when the largest piece has fewer
+    than ``min_largest`` voxels (an object seen edge-on or between fingers comes in small
+    pieces only: without this, the banana held at 90 degrees lost its cloud).
+
+    Used on the points labelled object: the held object is one piece (or a few large ones where
+    fingers cross it), while the hand's points the segmenter misses come in small islands on
+    the fingers, the thumb and the forearm, often centimetres from the object (half of the
+    held-out set's hand points called object lie more than 2 cm from any object point). The
+    share spares an object seen in pieces of similar size (a banana edge-on between fingers)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros(len(pts), dtype=bool)
+    if len(pts) == 0 or min_voxels <= 1 or voxel_m <= 0:
+        return out
+    from scipy import ndimage  # scipy comes with the perception extra (through robot)
+
+    idx = np.floor((pts - pts.min(axis=0)) / voxel_m).astype(np.int64)
+    shape = idx.max(axis=0) + 1
+    if int(np.prod(shape)) > 8_000_000:  # far outliers: a dense grid that large is not worth it
+        return out
+    grid = np.zeros(tuple(int(s) for s in shape), dtype=bool)
+    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    lab, n = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+    if n <= 1:
+        return out
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    sizes[0] = 0
+    if sizes.max() < min_largest:
+        return out
+    small = (sizes < min_voxels) & (sizes < max_share * sizes.max())
+    small[int(np.argmax(sizes))] = False
+    return small[lab[idx[:, 0], idx[:, 1], idx[:, 2]]]
+
+
 def points_to_mask(pixels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Boolean mask of the given (row, col) pixels (the label-free training masks start here)."""
     out = np.zeros(shape, dtype=bool)

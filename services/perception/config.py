@@ -44,6 +44,20 @@ class CropConfig(BaseModel):
         description="read the ROI every k-th pixel so that neither side exceeds this many (bounds the cost at 720p and above)",
     )
     palm_min_confidence: float = Field(default=0.3, ge=0.0, le=1.0)
+    fragment_min_voxels: int = Field(
+        default=20, ge=0,
+        description="object-labelled points in a connected piece of fewer than this many occupied voxels "
+                    "(fragment_voxel_m, 26-connected) other than the largest piece become hand: the hand's points "
+                    "the segmenter misses lie in small islands, the object in one large piece (0 = off)")
+    fragment_voxel_m: float = Field(default=0.006, gt=0.0, le=0.05, description="voxel size of fragment_min_voxels")
+    fragment_max_share: float = Field(
+        default=0.5, gt=0.0, le=1.0,
+        description="...and fewer voxels than this share of the largest piece's (an object seen in pieces of similar size keeps them)")
+    fragment_min_largest: int = Field(
+        default=30, ge=0,
+        description="...and only when the largest piece has at least this many voxels: an object seen edge-on or "
+                    "between fingers comes in small pieces only (without it the systematic suite fell from 28 to 22 "
+                    "of 30: the banana and the mayo bottle at 90 degrees lost their clouds)")
     fingertip_radius_m: float = Field(
         default=0.025, ge=0.0,
         description="the tracked thumb and hand tips join the hand cloud as spheres of points of this radius: a "

@@ -11,8 +11,10 @@ decoded messages, the bench and the tools call it directly. Steps, each in `clou
    few points remain (dark or shiny surfaces: the paper's first failure case);
 4. segment the hand in the ROI and label each cropped point hand or object;
 5. move the points to base, drop the robot's own points (the gripper enters the crop during the
-   approach and must never be taken for the object), voxel-downsample, and, when the config
-   asks (off by default), add the points of earlier frames that the arm now hides (`memory.py`);
+   approach and must never be taken for the object), give the object-labelled points of small
+   pieces apart from the object to the hand (`small_fragments`: what the segmenter misses of the
+   hand comes in islands), voxel-downsample, and, when the config asks (off by default), add
+   the points of earlier frames that the arm now hides (`memory.py`);
 6. ``no_object_points`` when too few object points remain.
 
 A frame that fails any step yields a `CloudResult` with ``reason`` set and no clouds to publish.
@@ -39,6 +41,7 @@ from services.perception.cloud import (
     filled_labels,
     label_points,
     palm_frame,
+    small_fragments,
     transform_points,
     voxel_downsample,
 )
@@ -95,6 +98,7 @@ class CloudResult:
     kept: np.ndarray | None = None
     n_hidden: int = 0  # points of earlier frames added because the robot hides them now (memory.py)
     elbow_base: np.ndarray | None = None  # (3,) the tracked elbow in base, when confident
+    n_fragment: int = 0  # object-labelled points of small pieces moved to the hand (cloud.small_fragments)
 
     def message(self, header: m.Header, crop_radius_m: float | None) -> m.HandObjectClouds:
         """The perception/clouds message of a published result (the service's, and the benches')."""
@@ -278,6 +282,15 @@ class Extractor:
             robot = near_robot(pts)
             n_robot = int((robot & keep).sum())
             keep &= ~robot
+        n_fragments = 0
+        if c.fragment_min_voxels > 0:
+            obj_idx = np.flatnonzero(~is_hand & keep)
+            frag = small_fragments(pts[obj_idx], c.fragment_voxel_m, c.fragment_min_voxels, c.fragment_max_share,
+                                   c.fragment_min_largest)
+            n_fragments = int(frag.sum())
+            if n_fragments:
+                is_hand = is_hand.copy()
+                is_hand[obj_idx[frag]] = True
         palm_base = T_base_cam @ palm_frame(kp, kp["palm"])
         hand = voxel_downsample(pts[is_hand & keep], c.voxel_m)
         hand, n_hidden_hand = self.hand_memory.update(hand, frame.header.stamp_ns, palm_base, frame.depth, cam,
@@ -303,7 +316,7 @@ class Extractor:
         elbow = transform_points(T_base_cam, kp["elbow"][None])[0] if "elbow" in kp else None
         return CloudResult(
             reason, hand, obj, palm_base, crop.roi, mask, len(crop.points), crop.flying, n_robot, detail, timings,
-            crop.pixels, is_hand, keep, n_hidden_hand + n_hidden_obj, elbow,
+            crop.pixels, is_hand, keep, n_hidden_hand + n_hidden_obj, elbow, n_fragments,
         )
 
 

@@ -148,6 +148,8 @@ class PerceptionService(Service):
             self.metrics.count("robot_points_removed", res.n_robot)
         if res.n_hidden:
             self.metrics.count("hidden_points_kept", res.n_hidden)
+        if res.n_fragment:
+            self.metrics.count("fragment_points_to_hand", res.n_fragment)
         self.metrics.latency_ms((self.clock.now_ns() - stamp) * 1e-6)
 
 

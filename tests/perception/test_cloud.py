@@ -21,6 +21,7 @@ from services.perception.cloud import (
     flying_pixels,
     label_points,
     project,
+    small_fragments,
     sphere_roi,
     transform_points,
     voxel_downsample,
@@ -219,3 +220,22 @@ def test_palm_frame_x_follows_the_forearm_line_whatever_the_fingers_do():
     assert np.allclose(T[:3, 3], palm)
     assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-9) and np.linalg.det(T[:3, :3]) > 0
     assert np.allclose(palm_frame({"palm": palm}, palm)[:3, :3], np.eye(3))  # no wrist: identity
+
+
+def test_small_fragments_are_the_small_pieces_besides_the_largest():
+    g = np.arange(0.0, 0.10, 0.003)
+    plate = np.stack(np.meshgrid(g, g, [0.0]), -1).reshape(-1, 3)          # 10 x 10 cm: ~280 voxels of 6 mm
+    island = plate[(plate[:, 0] < 0.012) & (plate[:, 1] < 0.012)] + [0.16, 0.0, 0.0]  # 1.2 cm square, 6 cm off
+    twin = plate + [0.0, 0.16, 0.0]                                        # as large as the plate
+    pts = np.concatenate([plate, island, twin])
+    small = small_fragments(pts, 0.006, 20)
+    n0, n1 = len(plate), len(island)
+    assert not small[:n0].any() and small[n0:n0 + n1].all() and not small[n0 + n1:].any()
+    # a piece as small as the largest one's share spares it: an object seen in several pieces
+    pieces = np.concatenate([island, island + [0.05, 0, 0], island + [0.10, 0, 0]])
+    assert not small_fragments(pieces, 0.006, 20, max_share=0.5).any()
+    assert small_fragments(pieces, 0.006, 20, max_share=1.0).sum() == 2 * n1
+    assert not small_fragments(pts, 0.006, 0).any() and len(small_fragments(np.zeros((0, 3)), 0.006, 20)) == 0
+    # only small pieces (the largest under min_largest): the object seen in bits keeps them all
+    assert not small_fragments(pieces, 0.006, 20, max_share=1.0, min_largest=10).any()
+    assert small_fragments(pts, 0.006, 20, min_largest=10)[n0:n0 + n1].all()

@@ -93,7 +93,8 @@ def test_robot_points_are_removed_with_the_robot_model():
 
     truth = _truth_points(frame, lab, scene.keypoints["palm"])
     assert len(truth[3]) > 50  # the gripper is in the crop
-    kw = dict(crop=CropConfig(voxel_m=0.0, flying_filter=False))
+    # fragments off: the unfiltered gripper's small pieces would otherwise go to the hand cloud
+    kw = dict(crop=CropConfig(voxel_m=0.0, flying_filter=False, fragment_min_voxels=0))
     kept = Extractor(TruthSegmenter(lab), **kw).process(frame, body, np.zeros(7))
     assert len(kept.object_points) == len(truth[2]) + len(truth[3])  # unfiltered: robot counts as object
     res = Extractor(TruthSegmenter(lab), robot_distance=robot_distance, **kw).process(frame, body, np.zeros(7))
@@ -356,3 +357,30 @@ def test_the_occlusion_memory_is_wired_to_its_switches():
         seg.labels = lab2
         counts[on] = ex.process(f2, b2, np.zeros(7)).n_hidden
     assert counts[False] == 0 and counts[True] > 0
+
+
+def test_a_small_island_of_hand_called_object_goes_to_the_hand_cloud():
+    """The segmenter misses a patch of the forearm: with the fragment rule it is hand again, and
+    the object, one large piece, keeps every point."""
+    scene = syn.hand_scene()
+    frame, body, lab = syn.frame_messages(scene, T_base_cam=T_BASE_CAM)
+    truth = _truth_points(frame, lab, scene.keypoints["palm"])
+    from services.perception.cloud import CameraModel, backproject, depth_to_meters
+
+    pts = backproject(depth_to_meters(frame.depth), CameraModel.from_msg(frame.intrinsics))
+    obj_cam = pts[lab == syn.OBJECT]
+    hand_px = np.argwhere(lab == syn.HAND)
+    d_obj = np.array([np.linalg.norm(obj_cam - pts[r, c], axis=1).min() for r, c in hand_px[::50]])
+    d_palm = np.linalg.norm(pts[hand_px[::50, 0], hand_px[::50, 1]] - scene.keypoints["palm"], axis=1)
+    r0, c0 = hand_px[::50][np.flatnonzero((d_obj > 0.05) & (d_palm < 0.15))[0]]
+    missed = lab.copy()
+    patch = np.zeros(lab.shape, bool)
+    patch[r0 - 2:r0 + 3, c0 - 2:c0 + 3] = True
+    patch &= lab == syn.HAND
+    missed[patch] = syn.OBJECT
+    kw = dict(voxel_m=0.0, flying_filter=False, fingertip_radius_m=0.0)
+    off = Extractor(TruthSegmenter(missed), CropConfig(fragment_min_voxels=0, **kw)).process(frame, body)
+    on = Extractor(TruthSegmenter(missed), CropConfig(fragment_min_voxels=20, **kw)).process(frame, body)
+    n = int(patch.sum())
+    assert len(off.object_points) == len(truth[2]) + n
+    assert len(on.object_points) == len(truth[2]) and len(on.hand_points) == len(truth[1])
