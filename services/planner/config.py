@@ -31,7 +31,7 @@ class SelectionConfig(_Section):
     w_prev: float = Field(5.0, ge=0, description="bias toward the previous choice (paper: 5)")
     s_min: float = Field(0.5, ge=0, le=1, description="minimum acceptable grasp score (ours)")
     standoff_m: float = Field(0.10, gt=0, le=0.3, description="standoff distance back along the grasp z (paper: 10 cm)")
-    push_m: float = Field(0.05, ge=0, le=0.1, description="push into the object along z before closing (paper: 5 cm)")
+    push_m: float = Field(0.05, ge=0, le=0.1, description="push into the object along z before closing (paper: 5 cm; 2 cm measured on 24 Dec: household 23 + 19 of 52 against 20 + 19, systematic 14 + 12 of 30 against 14 + 14, three cereal-box grasps nearer the fingertips squeezed out; README short table)")
     flip: bool = Field(True, description="also try every grasp turned 180 degrees about its z")
     score_memory: float = Field(0.7, ge=0, lt=1, description="per-grasp-id score smoothing: s = m * s_prev + (1 - m) * s_new (ours; 0 = raw scores)")
     switch_margin: float = Field(0.03, ge=0, description="hysteresis: the previous choice ranks as if this much cheaper (ours; 0 = the paper)")
