@@ -366,24 +366,38 @@ def small_fragments(points: np.ndarray, voxel_m: float, min_voxels: int, max_sha
     out = np.zeros(len(pts), dtype=bool)
     if len(pts) == 0 or min_voxels <= 1 or voxel_m <= 0:
         return out
-    from scipy import ndimage  # scipy comes with the perception extra (through robot)
+    from scipy.sparse import coo_matrix  # scipy comes with the perception extra (through robot)
+    from scipy.sparse.csgraph import connected_components
 
-    idx = np.floor((pts - pts.min(axis=0)) / voxel_m).astype(np.int64)
-    shape = idx.max(axis=0) + 1
-    if int(np.prod(shape)) > 8_000_000:  # far outliers: a dense grid that large is not worth it
-        return out
-    grid = np.zeros(tuple(int(s) for s in shape), dtype=bool)
-    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    lab, n = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+    # Occupied voxels only (a dense grid over a 40 cm crop costs milliseconds): each voxel is
+    # joined to those of its 26 neighbours that are occupied, found by key in the sorted keys.
+    idx = np.floor((pts - pts.min(axis=0)) / voxel_m).astype(np.int64) + 1
+    dims = idx.max(axis=0) + 2
+    keys = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    vox, point_vox = np.unique(keys, return_inverse=True)
+    rows, cols = [], []
+    for dx, dy, dz in _HALF_NEIGHBOURS:
+        want = vox + (dx * dims[1] + dy) * dims[2] + dz
+        at = np.minimum(np.searchsorted(vox, want), len(vox) - 1)
+        hit = vox[at] == want
+        rows.append(np.flatnonzero(hit))
+        cols.append(at[hit])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(len(vox), len(vox)))
+    n, piece = connected_components(graph, directed=False)
     if n <= 1:
         return out
-    sizes = np.bincount(lab.ravel(), minlength=n + 1)
-    sizes[0] = 0
+    sizes = np.bincount(piece, minlength=n)
     if sizes.max() < min_largest:
         return out
     small = (sizes < min_voxels) & (sizes < max_share * sizes.max())
     small[int(np.argmax(sizes))] = False
-    return small[lab[idx[:, 0], idx[:, 1], idx[:, 2]]]
+    return small[piece[point_vox.reshape(-1)]]
+
+
+# 13 of the 26 neighbour offsets, one of each opposite pair (the graph is undirected)
+_HALF_NEIGHBOURS = tuple((dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+                         if (dx, dy, dz) > (0, 0, 0))
 
 
 def points_to_mask(pixels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
