@@ -124,11 +124,36 @@ class NetConfig(BaseModel):
         description="skeleton radius of the union (tighter than the fallback's); 0.015 until the fourth-round net, "
                     "which calls more of the hand object and less of the object hand: with 0.02 it is better than "
                     "the third round at 0.015 on every held-out figure (services/perception/models/README.md)")
-    union_palm_radius_m: float = Field(default=0.035, gt=0.0)
+    union_palm_radius_m: float = Field(
+        default=0.04, gt=0.0,
+        description="palm sphere of the union (0.035 until the surface rule; 0.045 left 2 more of 80 held-out frames "
+                    "with no object cloud: an object in the fist is inside the sphere)")
     gate_radius_m: float = Field(
         default=0.07, ge=0.0,
         description="the net's hand pixels count only within this of the skeleton (0 = no gate): it calls skin-coloured objects hand")
     gate_arm_margin_m: float = Field(default=0.01, ge=0.0, description="the gate's forearm cone is this much wider than depth_seg's")
+    surface_tol_m: float = Field(
+        default=0.003, ge=0.0,
+        description="a point that only the skeleton calls hand goes back to the object when it lies within this of "
+                    "the plane of the object points around it (segment.on_object_surface): the capsules and the "
+                    "forearm cone also take the surface under and beside a finger or the sleeve (a book's face under "
+                    "the thumb, a cereal box's side along the forearm); 0 = off (24 Dec, held-out set: hand IoU "
+                    "0.776 -> 0.830, object points kept 78 -> 84 %, hand points called object 1.60 -> 1.64 %, "
+                    "with union_palm_radius_m 0.035 -> 0.04)")
+    dilate_cells: int = Field(
+        default=0, ge=0, le=8,
+        description="opt-in, 0 = off: the union's hand mask grown by this many ROI cells, the grown cells candidates "
+                    "of the surface rule (89 % of the hand points still called object lie within 2 cells of the hand "
+                    "mask, on the held-out set)")
+    dilate_min_kept: float = Field(
+        default=0.7, ge=0.0, le=1.0,
+        description="... and only where the grown mask leaves this share of the object points in the crop: an "
+                    "object seen only between the fingers is all boundary (without it 19 more of 80 held-out frames "
+                    "had no object cloud)")
+    surface_radius_m: float = Field(default=0.02, gt=0.0, description="... the object points within this")
+    surface_k: int = Field(default=20, ge=3, description="... this many of them (12: IoU 0.817 against 0.830)")
+    surface_max_rms_m: float = Field(default=0.002, gt=0.0, description="... lying this flat (RMS from their plane)")
+    surface_passes: int = Field(default=3, ge=1, description="... grown this many times (about surface_radius_m each; 1: IoU 0.794)")
 
 
 class ColorConfig(BaseModel):

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from common.errors import ConfigError
 from services.perception.cloud import CameraModel, Roi
@@ -194,6 +195,82 @@ class NetSegmenter(Segmenter):
         return full > self.logit_threshold
 
 
+def on_object_surface(candidates: np.ndarray, others: np.ndarray, radius_m: float, k: int, tol_m: float,
+                      max_rms_m: float, passes: int = 1) -> np.ndarray:
+    """(N,) bool: the candidate points that continue the surface of the ``others`` around them.
+
+    A candidate counts when its ``k`` nearest ``others`` (all within ``radius_m``) lie on a plane
+    (RMS distance under ``max_rms_m``, spread in two directions) and it is within ``tol_m`` of
+    that plane. Each pass adds the candidates found to ``others``, so the surface grows in from
+    the edge of a candidate region by about ``radius_m`` a pass.
+
+    Where it serves: the skeleton's capsules and forearm cone are as wide as the finger or
+    sleeve they stand for, so they also take the object surface under and beside them (a book's
+    face under the thumb, a cereal box's side along the sleeve). A finger lies 1-2 cm proud of
+    the surface it touches and is not on its plane; the surface itself is.
+    """
+    cand = np.asarray(candidates, dtype=np.float32).reshape(-1, 3)
+    pool = np.asarray(others, dtype=np.float32).reshape(-1, 3)
+    found = np.zeros(len(cand), dtype=bool)
+    if not len(cand) or len(pool) < k:
+        return found
+    # only the others that a pass can reach count (the ROI also holds the background behind)
+    reach = radius_m * (passes + 1)
+    near = np.all((pool >= cand.min(axis=0) - reach) & (pool <= cand.max(axis=0) + reach), axis=1)
+    pool = pool[near]
+    if len(pool) < k:
+        return found
+    tree = cKDTree(pool)
+    grown = np.zeros((0, 3), dtype=np.float32)  # candidates found so far, a surface of their own
+    todo = np.arange(len(cand))
+    for _ in range(max(passes, 0)):
+        if not len(todo):
+            break
+        dist, idx = tree.query(cand[todo], k=k, distance_upper_bound=radius_m)
+        pts = pool[np.minimum(idx, len(pool) - 1)]
+        if len(grown):
+            # the nearest k of the others and of the grown surface together (one tree each:
+            # rebuilding the others' tree every pass cost more than the rest of the rule)
+            d2, i2 = cKDTree(grown).query(cand[todo], k=min(k, len(grown)), distance_upper_bound=radius_m)
+            d2, i2 = d2.reshape(len(todo), -1), i2.reshape(len(todo), -1)
+            dist = np.concatenate([dist, d2], axis=1)
+            pts = np.concatenate([pts, grown[np.minimum(i2, len(grown) - 1)]], axis=1)
+            keep = np.argsort(dist, axis=1)[:, :k]
+            dist = np.take_along_axis(dist, keep, axis=1)
+            pts = np.take_along_axis(pts, keep[:, :, None], axis=1)
+        full = np.isfinite(dist).all(axis=1)
+        rows = todo[full]
+        nb = pts[full]  # (M, k, 3)
+        centre = nb.mean(axis=1)
+        rel = nb - centre[:, None]
+        evals, evecs = np.linalg.eigh(rel.transpose(0, 2, 1) @ rel / k)  # ascending
+        flat = (np.sqrt(np.maximum(evals[:, 0], 0.0)) <= max_rms_m) & (evals[:, 1] >= 4.0 * np.maximum(evals[:, 0], 1e-12))
+        off = np.abs(np.einsum("mi,mi->m", cand[rows] - centre, evecs[:, :, 0]))
+        hit = rows[flat & (off <= tol_m)]
+        if not len(hit):
+            break
+        found[hit] = True
+        grown = cand[found]
+        # the next pass looks again only where the surface just grew
+        rest = np.flatnonzero(~found)
+        if not len(rest):
+            break
+        d_new, _ = cKDTree(cand[hit]).query(cand[rest], k=1, distance_upper_bound=radius_m)
+        todo = rest[np.isfinite(d_new)]
+    return found
+
+
+@dataclass(frozen=True)
+class SurfaceRule:
+    """Parameters of `on_object_surface` for `UnionSegmenter`."""
+
+    radius_m: float = 0.02
+    k: int = 12
+    tol_m: float = 0.003
+    max_rms_m: float = 0.002
+    passes: int = 2
+
+
 class UnionSegmenter(Segmenter):
     """Hand where either segmenter says hand: the net's mask widened by the skeleton capsules.
 
@@ -204,15 +281,44 @@ class UnionSegmenter(Segmenter):
     (a `DepthSegmenter` with wide radii). The net, trained on bare hands, calls skin-coloured
     object surfaces hand (a cereal box's edge); the hand is never far from its skeleton."""
 
-    def __init__(self, first: Segmenter, second: Segmenter, gate: Segmenter | None = None) -> None:
-        self.first, self.second, self.gate = first, second, gate
+    def __init__(self, first: Segmenter, second: Segmenter, gate: Segmenter | None = None,
+                 surface: SurfaceRule | None = None, dilate_cells: int = 0, dilate_min_kept: float = 0.0,
+                 crop_radius_m: float = 0.2) -> None:
+        self.first, self.second, self.gate, self.surface = first, second, gate, surface
+        self.dilate_cells, self.dilate_min_kept, self.crop_radius_m = dilate_cells, dilate_min_kept, crop_radius_m
         self.name = f"{first.name}+{second.name}" + ("(gated)" if gate is not None else "")
 
     def mask(self, inp: SegInput) -> np.ndarray:
         first = self.first.mask(inp)
         if self.gate is not None:
             first &= self.gate.mask(inp)
-        return first | self.second.mask(inp)
+        second = self.second.mask(inp)
+        union = first | second
+        s, d = self.surface, self.dilate_cells
+        if s is None and d <= 0:
+            return union
+        rows, cols, pts = _valid_points(inp)
+        hand = union[rows, cols]
+        grown = hand
+        if d > 0:
+            size = 2 * d + 1
+            grown = cv2.dilate(union.astype(np.uint8), np.ones((size, size), np.uint8)).astype(bool)[rows, cols]
+        # the cells that only the skeleton or the dilation call hand: the surface rule's candidates
+        cand = (second & ~first)[rows, cols] | (grown & ~hand)
+        back = np.zeros(len(pts), dtype=bool)
+        if s is not None and cand.any():
+            back[cand] = on_object_surface(pts[cand], pts[~grown], s.radius_m, s.k, s.tol_m, s.max_rms_m, s.passes)
+        final = grown & ~back
+        if d > 0 and self.dilate_min_kept > 0:
+            # the dilation must leave most of the object: an object seen only between the
+            # fingers (a banana in the fist) is all boundary, and would vanish
+            near = np.linalg.norm(pts - np.asarray(inp.keypoints["palm"], np.float32), axis=1) <= self.crop_radius_m
+            before = int((near & ~hand).sum())
+            if before and int((near & ~final).sum()) < self.dilate_min_kept * before:
+                final = hand & ~back
+        out = union.copy()  # cells without depth keep the union's label
+        out[rows, cols] = final
+        return out
 
 
 def make_segmenter(cfg) -> Segmenter:
@@ -234,8 +340,12 @@ def make_segmenter(cfg) -> Segmenter:
             gate = DepthSegmenter(n.gate_radius_m, n.gate_radius_m, d.forearm_m,
                                   d.forearm_wrist_radius_m + n.gate_arm_margin_m, d.forearm_radius_m + n.gate_arm_margin_m,
                                   None if elbow_r is None else elbow_r + n.gate_arm_margin_m)
+        surface = None
+        if n.surface_tol_m > 0:
+            surface = SurfaceRule(n.surface_radius_m, n.surface_k, n.surface_tol_m, n.surface_max_rms_m, n.surface_passes)
         return UnionSegmenter(net, DepthSegmenter(n.union_finger_radius_m, n.union_palm_radius_m,
-                                                  d.forearm_m, d.forearm_wrist_radius_m, d.forearm_radius_m, elbow_r), gate)
+                                                  d.forearm_m, d.forearm_wrist_radius_m, d.forearm_radius_m, elbow_r),
+                              gate, surface, n.dilate_cells, n.dilate_min_kept, cfg.crop.radius_m)
     if kind == "depth":
         return depth
     if kind == "color":
