@@ -154,6 +154,10 @@ class NetConfig(BaseModel):
     surface_k: int = Field(default=20, ge=3, description="... this many of them (12: IoU 0.817 against 0.830)")
     surface_max_rms_m: float = Field(default=0.002, gt=0.0, description="... lying this flat (RMS from their plane)")
     surface_passes: int = Field(default=3, ge=1, description="... grown this many times (about surface_radius_m each; 1: IoU 0.794)")
+    surface_max_candidates: int = Field(
+        default=1500, ge=0,
+        description="... and past this many candidate points it runs on every k-th row and column, each answering for its "
+                    "block (0 = never): a frame where the net misses most of the hand took 35 ms with 5,800 candidates")
 
 
 class ColorConfig(BaseModel):

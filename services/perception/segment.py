@@ -5,7 +5,8 @@ step (d) -> (e)). Three segmenters behind one interface, chosen by ``segmenter``
 
 - `NetSegmenter` (``net``): the trained FCN of `net.py` on the ROI resized to a fixed square
   (160x160), so its cost does not depend on the camera resolution. The default when a
-  checkpoint is present.
+  checkpoint is present, as `UnionSegmenter`: the net's mask, gated to the skeleton's
+  neighbourhood, OR the skeleton's capsules, less the object surface the capsules take.
 - `DepthSegmenter` (``depth``): a non-learned FALLBACK. Points within a few centimetres of the
   tracked hand skeleton (forearm -> wrist -> palm -> hand tip, palm -> thumb) are hand. It needs
   no training and errs on the safe side (object points near the fingers become hand, so fewer
@@ -265,10 +266,11 @@ class SurfaceRule:
     """Parameters of `on_object_surface` for `UnionSegmenter`."""
 
     radius_m: float = 0.02
-    k: int = 12
+    k: int = 20
     tol_m: float = 0.003
     max_rms_m: float = 0.002
-    passes: int = 2
+    passes: int = 3
+    max_candidates: int = 1500
 
 
 class UnionSegmenter(Segmenter):
@@ -279,7 +281,16 @@ class UnionSegmenter(Segmenter):
 
     ``gate`` (optional): the first segmenter's hand pixels count only inside the gate's mask
     (a `DepthSegmenter` with wide radii). The net, trained on bare hands, calls skin-coloured
-    object surfaces hand (a cereal box's edge); the hand is never far from its skeleton."""
+    object surfaces hand (a cereal box's edge); the hand is never far from its skeleton.
+
+    ``surface`` (optional): the cells that only the second segmenter calls hand go back to the
+    object where they continue its surface (`on_object_surface`): the capsules are as wide as
+    the finger they stand for, and also take what the finger lies on.
+
+    ``dilate_cells`` (optional, off in the service): the union's hand mask grown by that many
+    cells, the grown cells candidates of the surface rule too, unless the grown mask leaves
+    under ``dilate_min_kept`` of the object-labelled points within ``crop_radius_m`` of the palm
+    (an object seen only between the fingers is all boundary)."""
 
     def __init__(self, first: Segmenter, second: Segmenter, gate: Segmenter | None = None,
                  surface: SurfaceRule | None = None, dilate_cells: int = 0, dilate_min_kept: float = 0.0,
@@ -307,7 +318,7 @@ class UnionSegmenter(Segmenter):
         cand = (second & ~first)[rows, cols] | (grown & ~hand)
         back = np.zeros(len(pts), dtype=bool)
         if s is not None and cand.any():
-            back[cand] = on_object_surface(pts[cand], pts[~grown], s.radius_m, s.k, s.tol_m, s.max_rms_m, s.passes)
+            back = self._surface_back(rows, cols, pts, cand, ~grown, s)
         final = grown & ~back
         if d > 0 and self.dilate_min_kept > 0:
             # the dilation must leave most of the object: an object seen only between the
@@ -319,6 +330,35 @@ class UnionSegmenter(Segmenter):
         out = union.copy()  # cells without depth keep the union's label
         out[rows, cols] = final
         return out
+
+    @staticmethod
+    def _surface_back(rows: np.ndarray, cols: np.ndarray, pts: np.ndarray, cand: np.ndarray, rest: np.ndarray,
+                      s: SurfaceRule) -> np.ndarray:
+        """(N,) bool: the candidate points `on_object_surface` gives back. Past ``max_candidates``
+        the rule runs on every k-th row and column only (candidates and others alike, the radius
+        k times as wide) and each of those cells answers for its k x k block, where the block's
+        depth is within twice ``tol_m`` of its own: its cost stays bounded (a frame where the net
+        misses most of the hand makes most of the capsules candidates)."""
+        stride = 1
+        n = int(cand.sum())
+        if s.max_candidates and n > s.max_candidates:
+            stride = int(np.ceil(np.sqrt(n / s.max_candidates)))
+        if stride == 1:
+            back = np.zeros(len(pts), dtype=bool)
+            back[cand] = on_object_surface(pts[cand], pts[rest], s.radius_m, s.k, s.tol_m, s.max_rms_m, s.passes)
+            return back
+        grid = (rows % stride == 0) & (cols % stride == 0)
+        sub = cand & grid
+        # a k-th of the points each way: the same k neighbours span k times the distance
+        found = on_object_surface(pts[sub], pts[rest & grid], s.radius_m * stride, s.k, s.tol_m, s.max_rms_m, s.passes)
+        shape = (int(rows.max()) // stride + 1, int(cols.max()) // stride + 1)
+        block = np.zeros(shape, dtype=bool)
+        depth = np.full(shape, np.inf, dtype=np.float32)
+        block[rows[sub] // stride, cols[sub] // stride] = found
+        depth[rows[sub] // stride, cols[sub] // stride] = pts[sub, 2]
+        r, c = rows // stride, cols // stride
+        # not across a depth step inside a block (a finger's edge over the face it lies on)
+        return cand & block[r, c] & (np.abs(pts[:, 2] - depth[r, c]) <= 2.0 * s.tol_m)
 
 
 def make_segmenter(cfg) -> Segmenter:
@@ -342,7 +382,8 @@ def make_segmenter(cfg) -> Segmenter:
                                   None if elbow_r is None else elbow_r + n.gate_arm_margin_m)
         surface = None
         if n.surface_tol_m > 0:
-            surface = SurfaceRule(n.surface_radius_m, n.surface_k, n.surface_tol_m, n.surface_max_rms_m, n.surface_passes)
+            surface = SurfaceRule(n.surface_radius_m, n.surface_k, n.surface_tol_m, n.surface_max_rms_m, n.surface_passes,
+                                  n.surface_max_candidates)
         return UnionSegmenter(net, DepthSegmenter(n.union_finger_radius_m, n.union_palm_radius_m,
                                                   d.forearm_m, d.forearm_wrist_radius_m, d.forearm_radius_m, elbow_r),
                               gate, surface, n.dilate_cells, n.dilate_min_kept, cfg.crop.radius_m)

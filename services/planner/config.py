@@ -35,6 +35,7 @@ class SelectionConfig(_Section):
     flip: bool = Field(True, description="also try every grasp turned 180 degrees about its z")
     score_memory: float = Field(0.7, ge=0, lt=1, description="per-grasp-id score smoothing: s = m * s_prev + (1 - m) * s_new (ours; 0 = raw scores)")
     switch_margin: float = Field(0.03, ge=0, description="hysteresis: the previous choice ranks as if this much cheaper (ours; 0 = the paper)")
+    min_score_share: float = Field(0.0, ge=0, le=1, description="opt-in, 0 = off: candidates scoring under this share of the set's best are not taken (ours: over 300 recorded attempts of 24 Dec, those under a quarter of the best succeeded 54 % of the time, those within three quarters of it 84 %; at 0.25, three runs of 24 Dec 10:31-10:48: systematic 13 and 12 of 15 against 12 and 15, household seed 0 20 of 26 against 23, no cereal-box drop on seed 0 but the mayo bottle at 90, a pen, a towel timing out while the robot waited for a better grasp, median time 7.7 s on seed 0 against 5.2; README short table)")
 
 
 class ChecksConfig(_Section):

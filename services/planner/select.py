@@ -61,6 +61,7 @@ class SelectionWeights:
     flip: bool = True
     score_memory: float = 0.7
     switch_margin: float = 0.03
+    min_score_share: float = 0.0
 
 
 def translate_z(T: np.ndarray, dz: float) -> np.ndarray:
@@ -201,6 +202,11 @@ def select_grasp(grasps: np.ndarray, scores: np.ndarray, prev: np.ndarray | None
         same = (cands.ids == prev_key[0]) & (cands.flipped == prev_key[1])
         cost = cost - w.switch_margin * same
     order = np.argsort(cost, kind="stable")
+    if w.min_score_share > 0:
+        # (ours, opt-in) a grasp scored far below the set's best is not taken, however near it
+        # lies: the distance terms outweigh the score's (at most w_s * s_min), and such grasps
+        # were the attempts that failed most; measured worse in the whole (the config's text)
+        order = order[cands.score[order] >= w.min_score_share * float(cands.score.max())]
     if checker is None:
         i = int(order[0])
         feas, report = None, CheckReport(None, 0, 1, {})

@@ -84,6 +84,20 @@ def test_previous_grasp_bias():
     assert select_grasp(np.stack([a, near]), [0.9, 0.9], prev_a, HOME, low_prev).grasp_id == 1
 
 
+def test_a_grasp_far_below_the_best_is_not_taken_with_min_score_share():
+    near = grasp_at([0.55, 0.0, 0.45])  # near home, scored low
+    far = grasp_at([0.75, 0.25, 0.25])  # far from home, scored high
+    g, s = np.stack([near, far]), [0.05, 0.4]
+    assert select_grasp(g, s, None, HOME, W).grasp_id == 0  # the distance terms win by default
+    share = SelectionWeights(min_score_share=0.25)
+    assert select_grasp(g, s, None, HOME, share).grasp_id == 1
+    chk = SkipChecker([])
+    select_grasp(g, s, None, HOME, share, checker=chk)
+    assert all(k[0] == 1 for k in chk.seen)  # the low one is never even checked
+    # within the share both stay candidates, and the cost decides as before
+    assert select_grasp(g, [0.3, 0.4], None, HOME, share).grasp_id == 0
+
+
 def test_flipping_doubles_the_candidates():
     g = np.stack([grasp_at([0.6, 0.0, 0.4 + 0.01 * i]) for i in range(7)])
     c = make_candidates(g, np.full(7, 0.8), np.arange(10, 17), W)
