@@ -65,16 +65,21 @@ def test_service_publishes_clouds_and_counts_rejected_frames(bus, start_service)
     # loaded machine the wrong-sized frame can be skipped, not refused, and never counted (the
     # likely cause of one failed clean-clone run)
     assert wait_for(bad_counted, 10.0), (metrics.latest(), svc.log())
-    # a frame without a tracked hand
-    frame, body = _frames(time.time_ns())
-    rgbd.put(frame)
-    body_pub.put(body.model_copy(update={"tracked": False}))
+    # a frame without a tracked hand, sent again until counted: as with the wrong-sized frame, a
+    # service that is behind may skip it (seen once in a clean-clone run)
+    sent = [0.0]
 
     def counted():
         mm = metrics.latest()
-        return mm is not None and mm.decode_errors.get("camera/rgbd", 0) >= 2 and \
-            mm.counters.get("bad_frame", 0) >= 1 and mm.counters.get("no_palm", 0) >= 1 and mm
-    mm = wait_for(counted, 10.0)
+        ok = mm is not None and mm.decode_errors.get("camera/rgbd", 0) >= 2 and \
+            mm.counters.get("bad_frame", 0) >= 1 and mm.counters.get("no_palm", 0) >= 1
+        if not ok and time.monotonic() - sent[0] > 0.5:
+            frame, body = _frames(time.time_ns())
+            rgbd.put(frame)
+            body_pub.put(body.model_copy(update={"tracked": False}))
+            sent[0] = time.monotonic()
+        return ok and mm
+    mm = wait_for(counted, 15.0)
     assert mm, (metrics.latest(), svc.log())
     assert mm.counters.get("published", 0) >= 4
     assert svc.alive()
