@@ -263,14 +263,20 @@ def on_object_surface(candidates: np.ndarray, others: np.ndarray, radius_m: floa
 
 @dataclass(frozen=True)
 class SurfaceRule:
-    """Parameters of `on_object_surface` for `UnionSegmenter`."""
+    """Parameters of `on_object_surface` for `UnionSegmenter` (the defaults are NetConfig's)."""
 
-    radius_m: float = 0.02
-    k: int = 20
-    tol_m: float = 0.003
-    max_rms_m: float = 0.002
-    passes: int = 3
-    max_candidates: int = 1500
+    radius_m: float
+    k: int
+    tol_m: float
+    max_rms_m: float
+    passes: int
+    max_candidates: int
+
+    @classmethod
+    def from_config(cls, n) -> "SurfaceRule":
+        """From a `NetConfig`'s ``surface_*`` keys."""
+        return cls(n.surface_radius_m, n.surface_k, n.surface_tol_m, n.surface_max_rms_m, n.surface_passes,
+                   n.surface_max_candidates)
 
 
 class UnionSegmenter(Segmenter):
@@ -382,8 +388,7 @@ def make_segmenter(cfg) -> Segmenter:
                                   None if elbow_r is None else elbow_r + n.gate_arm_margin_m)
         surface = None
         if n.surface_tol_m > 0:
-            surface = SurfaceRule(n.surface_radius_m, n.surface_k, n.surface_tol_m, n.surface_max_rms_m, n.surface_passes,
-                                  n.surface_max_candidates)
+            surface = SurfaceRule.from_config(n)
         return UnionSegmenter(net, DepthSegmenter(n.union_finger_radius_m, n.union_palm_radius_m,
                                                   d.forearm_m, d.forearm_wrist_radius_m, d.forearm_radius_m, elbow_r),
                               gate, surface, n.dilate_cells, n.dilate_min_kept, cfg.crop.radius_m)

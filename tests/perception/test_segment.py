@@ -6,7 +6,11 @@ from __future__ import annotations
 import numpy as np
 
 from services.perception.cloud import CameraModel, Roi
+from services.perception.config import NetConfig
 from services.perception.segment import SegInput, Segmenter, SurfaceRule, UnionSegmenter, on_object_surface
+
+
+RULE = SurfaceRule.from_config(NetConfig())  # the service's parameters
 
 
 def _plane(half_x: float, half_y: float, step: float) -> np.ndarray:
@@ -77,7 +81,7 @@ def test_the_union_hands_back_only_the_skeleton_only_cells_on_the_object_surface
     net[58:63, 60:100] = True  # the net sees part of the finger
     inp = SegInput(np.zeros((h, w, 3), np.uint8), depth, Roi(0, 0, w, h), cam, {"palm": np.zeros(3)})
     plain = UnionSegmenter(_Fixed(net, "net"), _Fixed(capsule, "caps"))
-    ruled = UnionSegmenter(_Fixed(net, "net"), _Fixed(capsule, "caps"), surface=SurfaceRule())
+    ruled = UnionSegmenter(_Fixed(net, "net"), _Fixed(capsule, "caps"), surface=RULE)
     a, b = plain.mask(inp), ruled.mask(inp)
     assert a[capsule].all()
     face_in_capsule = capsule & ~finger
@@ -101,8 +105,8 @@ def test_the_dilation_takes_the_ring_of_hand_the_net_missed_and_gives_the_face_b
     depth[blob | ring] = 0.585  # the hand, 1.5 cm proud of the face
     nothing = np.zeros((h, w), bool)
     inp = _face_input(depth)
-    plain = UnionSegmenter(_Fixed(blob, "net"), _Fixed(nothing, "caps"), surface=SurfaceRule())
-    grown = UnionSegmenter(_Fixed(blob, "net"), _Fixed(nothing, "caps"), surface=SurfaceRule(), dilate_cells=1,
+    plain = UnionSegmenter(_Fixed(blob, "net"), _Fixed(nothing, "caps"), surface=RULE)
+    grown = UnionSegmenter(_Fixed(blob, "net"), _Fixed(nothing, "caps"), surface=RULE, dilate_cells=1,
                            dilate_min_kept=0.8, crop_radius_m=0.2)
     a, b = plain.mask(inp), grown.mask(inp)
     assert not a[ring].any() and b[ring].all()  # the missed ring is hand once dilated
