@@ -48,7 +48,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from common.robot import gripper as gr
-from services.grasping.backs import complete_back, is_sheet, slab_back, solid_behind_face
+from services.grasping.backs import complete_back, is_draped_sheet, is_sheet, slab_back, solid_behind_face
 from services.grasping.boxes import Box, box_alignment, box_back, box_pinches, fit_box, snap_normals
 from services.grasping.pinch import expel_factor, group_min_max, hand_frame_points, turn_factor, turn_gain
 
@@ -98,6 +98,19 @@ class AnalyticParams:
     # its deepest point would invent a slab that blocks every grasp of its edge.
     sheet_thickness: float = 0.008
     sheet_ratio: float = 0.12
+    # A draped sheet (`backs.is_draped_sheet`): a cloth or a towel hanging from the giver's hand
+    # bends in folds, so its seen surface is 9-13 mm thick RMS as a whole (over the flat sheet's
+    # 8 mm) while every few centimetres of it is flat to a millimetre. Wide (second extent over
+    # `draped_min_extent`), at most `draped_thickness` and `draped_ratio` of that extent thick,
+    # and its points within `draped_local_rms` of their 20-neighbour planes (RMS, the median
+    # point): a sheet too. Measured on recorded clouds: the towel and the T-shirt 1.1-1.5 mm
+    # local RMS, the frames of a bottle's seen half that pass the extents (the mayo bottle
+    # upright, 8 cm wide with the fingers' gaps) 1.6-7.5 mm; a bowl has ratio 0.5. 0 for
+    # `draped_min_extent` turns the test off.
+    draped_min_extent: float = 0.045
+    draped_thickness: float = 0.016
+    draped_ratio: float = 0.2
+    draped_local_rms: float = 0.0016
     # A flat seen surface (`solid_flat_share` of its points within `solid_flat_tol` of one plane)
     # with the giver's palm centre more than `solid_palm_depth` behind that plane is the front
     # face of a solid, not a sheet: a hand pinching a sheet has its palm within 2-5 cm of it (a
@@ -257,7 +270,7 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         pts = voxel_downsample(raw, params.voxel) if len(raw) >= 3 else raw
         normals = estimate_normals(pts, params.normal_k)
         observed = np.ones(len(pts), bool)
-        sheet = is_sheet(pts, params)
+        sheet = is_sheet(pts, params) or is_draped_sheet(pts, params)
         box, back_measured = None, False
     else:
         eye = np.asarray(params.viewpoint, float)
@@ -269,7 +282,7 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
         normals[flip] *= -1
         observed = np.ones(len(pts), bool)
         solid = solid_behind_face(pts, palm_T, eye, params)
-        sheet = solid is None and is_sheet(pts, params)
+        sheet = solid is None and (is_sheet(pts, params) or is_draped_sheet(pts, params))
         back_measured = False
         box = fit_box(pts, normals, params) if params.box_fit and not sheet else None
         if box is not None:

@@ -1,9 +1,10 @@
 """The unseen back of a partial object cloud: what lies behind the surface the camera sees.
 
 Where it sits: `analytic.prepare_frame` completes each cloud before grasps are sampled and
-scored, choosing one of: nothing (a sheet: `is_sheet`, its back is right behind it), a slab (one
-flat face with the giver's palm far behind it: `solid_behind_face`, `slab_back`), a fitted box's
-unseen faces (`boxes.box_back`), or else the mirror of the seen surface (`complete_back`).
+scored, choosing one of: nothing (a sheet: `is_sheet`, or a folded cloth: `is_draped_sheet`; its
+back is right behind it), a slab (one flat face with the giver's palm far behind it:
+`solid_behind_face`, `slab_back`), a fitted box's unseen faces (`boxes.box_back`), or else the
+mirror of the seen surface (`complete_back`).
 Mirrored and slab points block the gripper and widen a pinch; what the fingers hold must have
 been seen (`analytic._geometry`).
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 if TYPE_CHECKING:
     from services.grasping.analytic import AnalyticParams
@@ -40,6 +42,22 @@ def is_sheet(points: np.ndarray, params: AnalyticParams) -> bool:
         return False
     sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False) / np.sqrt(len(points))
     return bool(sv[2] < params.sheet_thickness and sv[2] < params.sheet_ratio * sv[1])
+
+
+def is_draped_sheet(points: np.ndarray, params: AnalyticParams, k: int = 20) -> bool:
+    """True when the points lie on a wide surface that is folded or bent but flat wherever one
+    looks closely: a cloth hanging from the hand (see AnalyticParams.draped_min_extent). The
+    local test (a plane fitted to each point's `k` nearest neighbours) runs only when the global
+    extents pass, so it costs nothing on most clouds."""
+    if params.draped_min_extent <= 0 or len(points) <= k:
+        return False
+    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False) / np.sqrt(len(points))
+    if sv[1] < params.draped_min_extent or sv[2] > params.draped_thickness or sv[2] > params.draped_ratio * sv[1]:
+        return False
+    _, idx = cKDTree(points).query(points, k=k)
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    smallest = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb) / k)[:, 0]
+    return bool(np.median(np.sqrt(np.maximum(smallest, 0.0))) <= params.draped_local_rms)
 
 
 def solid_behind_face(points: np.ndarray, palm_T: np.ndarray | None, viewpoint: np.ndarray,

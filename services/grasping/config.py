@@ -59,6 +59,11 @@ class GraspingConfig(ServiceConfig):
         default=0.0, ge=0.0, le=1.0,
         description="analytic score times (1 - this x closing width / the 8 cm opening): of two pinches, the "
                     "narrower across the pads (0 = off)")
+    draped_min_extent: float = Field(
+        default=0.045, ge=0.0,
+        description="a wide (second extent over this, m), folded but locally flat seen surface is a draped sheet "
+                    "(a towel, a T-shirt): no back guessed, pinched at its edges like a flat sheet (0 = off; "
+                    "services/grasping/README.md \"Sheets\")")
     camera_position: tuple[float, float, float] | None = Field(
         default=(0.30, -0.85, 0.50),
         description="camera position in base (the sim's by default): orients normals and mirrors the visible "

@@ -205,7 +205,8 @@ def pipeline_from_config(cfg) -> GraspPipeline:
     a_params = analytic.AnalyticParams(max_object_points=cfg.max_object_points, hand_margin=cfg.hand_margin,
                                        viewpoint=cfg.camera_position,
                                        object_core_tolerance=cfg.object_core_tolerance,
-                                       narrow_preference=cfg.narrow_preference)
+                                       narrow_preference=cfg.narrow_preference,
+                                       draped_min_extent=cfg.draped_min_extent)
     params = PipelineParams(
         refine=RefineParams(n_grasps=cfg.n_grasps, perturb_m=cfg.perturb_m, min_score=cfg.min_score,
                             resample_below=cfg.resample_below, resample_min=cfg.resample_min,

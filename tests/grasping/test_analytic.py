@@ -192,6 +192,38 @@ def test_a_sheet_is_not_given_a_mirrored_back_and_is_pinched_at_its_edge(rng):
     assert len(p) > 0 and np.all(s > 0)
 
 
+def _draped(rng, n=3000, amplitude=0.015, wavelength=0.2):
+    """A cloth hanging in folds (a T-shirt held by its end): 30 x 20 cm, folds `amplitude` deep
+    across x, 0.5 mm noise; facing -y (the camera's side)."""
+    u = rng.uniform(-1, 1, (n, 2)) * [0.15, 0.10]
+    fold = amplitude * np.sin(2 * np.pi * u[:, 0] / wavelength) + rng.normal(0, 0.0005, n)
+    return np.c_[u[:, 0], fold, u[:, 1]] + [0.6, 0.0, 0.4]
+
+
+def test_a_cloth_in_folds_is_a_draped_sheet_and_a_bottle_is_not(rng):
+    params = analytic.AnalyticParams()
+    cloth = _draped(rng)
+    assert not backs.is_sheet(cloth, params)  # 1 cm thick as a whole: the flat test says no
+    assert backs.is_draped_sheet(cloth, params)
+    frame = analytic.prepare_frame(cloth, np.zeros((0, 3)), None, params, rng)
+    assert frame.sheet and frame.observed.all()  # no mirrored back 2 cm behind the folds
+    edges = analytic.edge_pinches(frame, rng, params)
+    assert len(edges) > 0
+    s, w = analytic.score(frame, edges, params)
+    assert (s > 0).any() and np.median(w[s > 0]) < 0.02  # pinches across the cloth, not the folds
+    # the test is off at 0
+    assert not backs.is_draped_sheet(cloth, analytic.AnalyticParams(draped_min_extent=0.0))
+    # folds too deep for a sheet: a 3 cm wave is a solid's surface as far as one view tells
+    assert not backs.is_draped_sheet(_draped(rng, amplitude=0.03), params)
+    # the seen half of a bottle (3.5 cm radius, 20 cm long): narrow and curved
+    a = rng.uniform(-np.pi / 2, np.pi / 2, 3000)
+    bottle = np.c_[0.035 * np.sin(a), -0.035 * np.cos(a), rng.uniform(-0.1, 0.1, 3000)] + [0.6, 0.0, 0.4]
+    assert not backs.is_draped_sheet(bottle, params)
+    # corrugations finer than the neighbourhoods fail the local test (the flat test alone decides)
+    rough = _draped(rng, amplitude=0.004, wavelength=0.01)
+    assert not backs.is_draped_sheet(rough, params)
+
+
 def test_a_flat_face_with_the_palm_far_behind_it_is_a_solid_not_a_sheet(rng):
     # a 17 x 12 cm face (the plastic container's lid turned to the camera): as a sheet it is
     # pinched at its edge with the far pad inside the container; the giver's palm 7 cm behind
