@@ -37,6 +37,9 @@ class SelectionConfig(_Section):
     switch_margin: float = Field(0.03, ge=0, description="hysteresis: the previous choice ranks as if this much cheaper (ours; 0 = the paper)")
     min_score_share: float = Field(0.0, ge=0, le=1, description="opt-in, 0 = off: candidates scoring under this share of the set's best are not taken (ours: over 300 recorded attempts of 24 Dec, those under a quarter of the best succeeded 54 % of the time, those within three quarters of it 84 %; at 0.25, three runs of 24 Dec 10:31-10:48: systematic 13 and 12 of 15 against 12 and 15, household seed 0 20 of 26 against 23, no cereal-box drop on seed 0 but the mayo bottle at 90, a pen, a towel timing out while the robot waited for a better grasp, median time 7.7 s on seed 0 against 5.2; README short table)")
 
+    min_score: float = Field(0.05, ge=0, le=1, description="no candidate scoring under this is taken until min_score_patience_s after the object was presented (ours: of 299 grasp attempts in 13 recorded runs of 24 Dec, those on grasps scored under 0.05 and started 2-6 s after the presentation succeeded 45 % of the time, the rest 88 %; 0 = off)")
+    min_score_patience_s: float = Field(3.0, ge=0, description="how long after the object was presented min_score holds; after that any feasible grasp may be taken (the mayo bottle at 90 degrees has nothing better for 10-20 s; a floor without an end timed it out: min_score_share)")
+
 
 class ChecksConfig(_Section):
     standoff_clearance_m: float = Field(0.05, ge=0, description="arm-to-hand clearance at the standoff and on the joint path")

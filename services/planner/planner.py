@@ -50,7 +50,7 @@ from services.planner.obstacles import (
     with_object_obstacles,
 )
 from services.planner.progress import ApproachProgress
-from services.planner.select import Selection, clear_pose, pose_error, select_grasp
+from services.planner.select import Selection, SelectionWeights, clear_pose, pose_error, select_grasp
 from services.planner.task import Decision, Observation, TaskModel
 
 log = logging.getLogger(__name__)
@@ -115,6 +115,7 @@ class Planner:
         self.config = config or PlannerConfig()
         self.metrics = metrics or _Counts()
         self.weights = self.config.weights()
+        self._weights_unfloored = replace(self.weights, min_score=0.0)
         self.checker = checker or RobotChecker(self.config.check_params())
         self.kin = self.checker.kin
         q_home = np.asarray(self.kin.limits.q_home, dtype=np.float64)
@@ -139,6 +140,7 @@ class Planner:
         self.latched: Latched | None = None
         self._last_status: tuple | None = None
         self._hand_axis: np.ndarray | None = None  # the hand cloud's last principal axis (its sign)
+        self._presented_ns: int | None = None  # when the task model first judged the object presented
         # the joint path control follows while the straight line is blocked (a detour or an RRT),
         # or while RMPflow's approach has stalled (`progress.py`): (key, path)
         self._follow: tuple[tuple[int, bool], np.ndarray] | None = None
@@ -209,6 +211,11 @@ class Planner:
         # set that left the choice out (seen: on the mayo bottle held flat the refined set was
         # empty one frame in three, and each empty set dropped the approach to tracking)
         sel: Selection | None = None
+        # the score floor's clock (`_weights_now`): the task model's judgement of the last tick
+        if not self.task.mem.presented:
+            self._presented_ns = None
+        elif self._presented_ns is None:
+            self._presented_ns = now_ns
         if fresh["robot"] and vision_fresh and hand_visible and not busy:
             self.checker.update(q, check_points(clouds, cfg, arm))
             poses, scores, ids = self._smoothed_set(now_ns, grasps, clouds)
@@ -216,7 +223,7 @@ class Planner:
             if not keep.all():
                 self.metrics.count("skipped_failed_grasp", int((~keep).sum()))
                 poses, scores, ids = poses[keep], scores[keep], ids[keep]
-            sel = select_grasp(poses, scores, self.prev_standoff, self.home_hand, self.weights, ids=ids,
+            sel = select_grasp(poses, scores, self.prev_standoff, self.home_hand, self._weights_now(now_ns), ids=ids,
                                prev_key=self.prev_key, checker=self.checker)
             if not sel.found:
                 for reason, n in sel.rejected.items():
@@ -355,6 +362,24 @@ class Planner:
             aligned = poses[:, :3, 2] @ grasp[:3, 2] >= cos_max
             near |= close & aligned
         return near
+
+    def _weights_now(self, now_ns: int) -> SelectionWeights:
+        """The selection's weights for this tick: with the score floor (``min_score``) until
+        ``min_score_patience_s`` after the object was presented, without it after that.
+
+        Early in a presentation the set often holds a near-zero grasp that is feasible and near
+        while the better ones are blocked by the hand for a moment; taken, those failed half the
+        time (ours: of 299 recorded attempts, the 31 on grasps scored under 0.05 started 2-6 s
+        after the presentation succeeded 45 %, the rest 88 %). Waiting a little for the set to
+        change costs less than a drop. A floor for the whole episode waited on objects that have
+        nothing better (the mayo bottle at 90 degrees: `min_score_share`'s timeouts), hence the
+        patience."""
+        w = self.weights
+        if w.min_score <= 0 or self._presented_ns is None:
+            return w
+        if now_ns - self._presented_ns < w.min_score_patience_s * 1e9:
+            return w
+        return self._weights_unfloored
 
     def _smoothed_set(self, now_ns: int, grasps: m.GraspSet, clouds: m.HandObjectClouds):
         """The grasp set as selection sees it: smoothed per grasp id, plus the remembered choice.

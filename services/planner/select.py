@@ -34,6 +34,10 @@ the printed text cannot be taken literally:
   ``clearance_hysteresis_m`` (5 mm) of either clearance (a new choice must keep them whole), and
   the planner smooths each grasp id's score over frames (``score_memory``; the evaluator's score
   of one grasp jumps by tenths from frame to frame), both so that noise alone does not switch.
+- Score floor (ours, ``min_score``): candidates scored under it are not taken. The planner sets
+  it for the first ``min_score_patience_s`` (3 s) after the object is presented and lifts it
+  after (`Planner._weights_now`): early on, a near-zero grasp is often the nearest feasible one
+  while better ones are blocked by the hand for a moment, and such attempts failed half the time.
 - Then, in cost order, the first candidate that passes every check is chosen. The checks (IK,
   clearances, joint and Cartesian paths on the Panda model) are `services.planner.checks`'s
   `RobotChecker`, behind the `FeasibilityChecker` protocol here; the list is in its docstring.
@@ -62,6 +66,8 @@ class SelectionWeights:
     score_memory: float = 0.7
     switch_margin: float = 0.03
     min_score_share: float = 0.0
+    min_score: float = 0.0
+    min_score_patience_s: float = 0.0
 
 
 def translate_z(T: np.ndarray, dz: float) -> np.ndarray:
@@ -207,6 +213,10 @@ def select_grasp(grasps: np.ndarray, scores: np.ndarray, prev: np.ndarray | None
         # lies: the distance terms outweigh the score's (at most w_s * s_min), and such grasps
         # were the attempts that failed most; measured worse in the whole (the config's text)
         order = order[cands.score[order] >= w.min_score_share * float(cands.score.max())]
+    if w.min_score > 0:
+        # (ours) an absolute floor; the planner lifts it `min_score_patience_s` after the object
+        # was presented (`Planner._weights_now`), so it delays a choice, never forbids one
+        order = order[cands.score[order] >= w.min_score]
     if checker is None:
         i = int(order[0])
         feas, report = None, CheckReport(None, 0, 1, {})

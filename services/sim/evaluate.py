@@ -34,12 +34,13 @@ HANDOVERSIM_LIMIT_S = 13.0
 # rate: 9 FPS segmentation and 5 Hz grasps as in the paper. The planner runs at 10 Hz with IK one
 # candidate at a time under a time limit (Trac-IK's way). The refinement drops a grasp that
 # touches the hand at once, as the paper does, whatever ours is set to (`hand_frames_to_drop`
-# can hold it back); it keeps our tempered acceptance and low-score dropping. Not reproduced: segmentation of the full frame
+# can hold it back); it keeps our tempered acceptance and low-score dropping. The planner takes
+# any feasible grasp from the start (no early score floor, `selection.min_score`). Not reproduced: segmentation of the full frame
 # (ours always segments the crop's region of interest).
 PAPER_PROFILE: dict[str, list[str]] = {
     "perception": ["--set", "rate_hz=9"],
     "grasping": ["--set", "rate_hz=5", "--set", "hand_frames_to_drop=1"],
-    "planner": ["--set", "rate_hz=10", "--set", "checks.ik_mode=paper"],
+    "planner": ["--set", "rate_hz=10", "--set", "checks.ik_mode=paper", "--set", "selection.min_score=0"],
 }
 
 

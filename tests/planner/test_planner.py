@@ -715,3 +715,26 @@ def test_object_points_are_obstacles_on_the_way_and_not_at_the_standoff():
     assert len(with_object_obstacles(hand, obj, standoff, None, 200, 0.08)) == 5 + 200
     assert len(with_object_obstacles(hand, obj, standoff, near, 200, 0.08)) == 5
     assert len(with_object_obstacles(hand, obj, standoff, far, 0, 0.08)) == 5
+
+
+def test_near_zero_grasps_wait_out_the_score_floors_patience_then_are_taken(planner):
+    w = planner.weights
+    assert w.min_score == pytest.approx(0.05) and w.min_score_patience_s == pytest.approx(3.0)
+    low = np.full(len(scene.grasp_poses()), 0.02)
+    t, presented_at, found_at = T0, None, None
+    for _ in range(100):  # 6.6 s of ticks
+        out = planner.tick(t, scene.grasp_set(t, scores=low), scene.clouds(t),
+                           scene.robot_state(t, planner.q_home, planner.kin))
+        if presented_at is None and planner.task.mem.presented:
+            presented_at = t
+        if out.selection is not None and out.selection.found and found_at is None:
+            found_at = t
+        t += 66 * MS
+    assert presented_at is not None and found_at is not None
+    # nothing over the floor: no choice until the patience ran out, then the low grasps are taken
+    assert found_at - presented_at >= 3000 * MS
+    assert out.decision.action == "approach"
+    # a set with a grasp over the floor is chosen at once, as always
+    fresh = Planner(PlannerConfig(), checker=planner.checker)
+    out, _ = run(fresh, 1)
+    assert out.selection.found

@@ -190,3 +190,14 @@ def test_rrt_validity_refuses_states_past_its_deadline():
     v.deadline = time.perf_counter() - 1.0
     # the one-state calls fail past the deadline; the exact batch check does not change
     assert not v(q) and bool(v.batch(q[None])[0])
+
+
+def test_a_grasp_under_the_score_floor_is_not_taken_and_the_next_one_is():
+    near = grasp_at([0.55, 0.0, 0.45])  # near home, scored near zero
+    far = grasp_at([0.75, 0.25, 0.25])
+    g = np.stack([near, far])
+    floor = SelectionWeights(min_score=0.05)
+    assert select_grasp(g, [0.01, 0.2], None, HOME, W).grasp_id == 0
+    assert select_grasp(g, [0.01, 0.2], None, HOME, floor).grasp_id == 1
+    # a set with nothing over the floor has no choice (the planner lifts the floor after a while)
+    assert not select_grasp(g, [0.01, 0.02], None, HOME, floor, checker=SkipChecker([])).found
