@@ -373,7 +373,8 @@ class Planner:
         after the presentation succeeded 45 %, the rest 88 %). Waiting a little for the set to
         change costs less than a drop. A floor for the whole episode waited on objects that have
         nothing better (the mayo bottle at 90 degrees: `min_score_share`'s timeouts), hence the
-        patience."""
+        patience. Opt-in (``selection.min_score``, 0 by default): four runs with it at 0.05 did
+        not score above the code without it (config.py)."""
         w = self.weights
         if w.min_score <= 0 or self._presented_ns is None:
             return w

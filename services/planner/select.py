@@ -34,10 +34,11 @@ the printed text cannot be taken literally:
   ``clearance_hysteresis_m`` (5 mm) of either clearance (a new choice must keep them whole), and
   the planner smooths each grasp id's score over frames (``score_memory``; the evaluator's score
   of one grasp jumps by tenths from frame to frame), both so that noise alone does not switch.
-- Score floor (ours, ``min_score``): candidates scored under it are not taken. The planner sets
-  it for the first ``min_score_patience_s`` (3 s) after the object is presented and lifts it
-  after (`Planner._weights_now`): early on, a near-zero grasp is often the nearest feasible one
-  while better ones are blocked by the hand for a moment, and such attempts failed half the time.
+- Score floor (ours, opt-in, off by default: measured worse end to end, the config's text):
+  candidates scored under ``min_score`` are not taken. The planner sets it for the first
+  ``min_score_patience_s`` (3 s) after the object is presented and lifts it after
+  (`Planner._weights_now`): early on, a near-zero grasp is often the nearest feasible one while
+  better ones are blocked by the hand for a moment, and such attempts failed half the time.
 - Then, in cost order, the first candidate that passes every check is chosen. The checks (IK,
   clearances, joint and Cartesian paths on the Panda model) are `services.planner.checks`'s
   `RobotChecker`, behind the `FeasibilityChecker` protocol here; the list is in its docstring.

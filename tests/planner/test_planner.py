@@ -717,9 +717,12 @@ def test_object_points_are_obstacles_on_the_way_and_not_at_the_standoff():
     assert len(with_object_obstacles(hand, obj, standoff, far, 0, 0.08)) == 5
 
 
-def test_near_zero_grasps_wait_out_the_score_floors_patience_then_are_taken(planner):
+def test_near_zero_grasps_wait_out_the_score_floors_patience_then_are_taken(shared_checker):
+    shared_checker._seeds.clear()
+    planner = Planner(PlannerConfig(selection={"min_score": 0.05}), checker=shared_checker)  # opt-in
     w = planner.weights
     assert w.min_score == pytest.approx(0.05) and w.min_score_patience_s == pytest.approx(3.0)
+    assert PlannerConfig().weights().min_score == 0.0  # off by default
     low = np.full(len(scene.grasp_poses()), 0.02)
     t, presented_at, found_at = T0, None, None
     for _ in range(100):  # 6.6 s of ticks
@@ -735,6 +738,6 @@ def test_near_zero_grasps_wait_out_the_score_floors_patience_then_are_taken(plan
     assert found_at - presented_at >= 3000 * MS
     assert out.decision.action == "approach"
     # a set with a grasp over the floor is chosen at once, as always
-    fresh = Planner(PlannerConfig(), checker=planner.checker)
+    fresh = Planner(PlannerConfig(selection={"min_score": 0.05}), checker=planner.checker)
     out, _ = run(fresh, 1)
     assert out.selection.found
