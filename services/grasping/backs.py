@@ -36,11 +36,16 @@ def complete_back(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray
     return mirrored, m_normals
 
 
+def _spread(points: np.ndarray) -> np.ndarray:
+    """The RMS extents of the points along their three principal axes, largest first."""
+    return np.linalg.svd(points - points.mean(axis=0), compute_uv=False) / np.sqrt(len(points))
+
+
 def is_sheet(points: np.ndarray, params: AnalyticParams) -> bool:
     """True when the points lie on a thin, wide surface (see AnalyticParams.sheet_thickness)."""
     if len(points) < 10:
         return False
-    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False) / np.sqrt(len(points))
+    sv = _spread(points)
     return bool(sv[2] < params.sheet_thickness and sv[2] < params.sheet_ratio * sv[1])
 
 
@@ -51,7 +56,7 @@ def is_draped_sheet(points: np.ndarray, params: AnalyticParams, k: int = 20) -> 
     extents pass, so it costs nothing on most clouds."""
     if params.draped_min_extent <= 0 or len(points) <= k:
         return False
-    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False) / np.sqrt(len(points))
+    sv = _spread(points)
     if sv[1] < params.draped_min_extent or sv[2] > params.draped_thickness or sv[2] > params.draped_ratio * sv[1]:
         return False
     _, idx = cKDTree(points).query(points, k=k)
