@@ -125,11 +125,16 @@ class RenderWorker:
         if self.error is not None:
             raise self.error
 
-    def submit(self, job: dict, timeout: float = 30.0) -> float:
-        """Queue one frame; waits (returns the seconds waited) while the previous is unfinished."""
+    def submit(self, job: dict, timeout: float = 30.0, stop: threading.Event | None = None) -> float | None:
+        """Queue one frame; waits (returns the seconds waited) while the previous is unfinished.
+        None, the frame dropped, when `stop` is set meanwhile: a daemon asked to stop must not
+        sit out a slow frame (seen once in CI: the sim still running 15 s after SIGINT)."""
         t0 = time.monotonic()
-        if not self._idle.wait(timeout):
-            raise TimeoutError("the camera renderer did not finish a frame in 30 s")
+        while not self._idle.wait(0.05 if stop is not None else timeout):
+            if stop is not None and stop.is_set():
+                return None
+            if time.monotonic() - t0 >= timeout:
+                raise TimeoutError(f"the camera renderer did not finish a frame in {timeout:.0f} s")
         waited = time.monotonic() - t0
         self._idle.clear()
         self._put(("frame", job))
@@ -396,7 +401,9 @@ class SimService(Service):
         r.update_scene(w.data, scene)
         truth = w.truth() if self.cfg.truth else None
         waited = self.render.submit({"scene": scene, "stamp_ns": self.sim_ns(), "truth": truth,
-                                     "seq": self._seq.get("rgbd", 0)})
+                                     "seq": self._seq.get("rgbd", 0)}, stop=self.stop_event)
+        if waited is None:
+            return  # stopping
         self._seq["rgbd"] = self._seq.get("rgbd", 0) + 1
         if waited > 0.001:
             self.metrics.count("render_waits")

@@ -134,3 +134,21 @@ def test_first_episode_waits_for_the_named_services(bus, start_service):
     assert ev is not None and ev.event == "start", sim.log()
     assert wait_for(lambda: state.received > 10, timeout=30), sim.log()
     assert sim.stop() == 0, sim.log()[-4000:]
+
+
+def test_a_stopping_sim_does_not_wait_out_a_slow_frame():
+    # the render thread stuck in its sink (a slow frame): submit waits for it, but returns None
+    # as soon as the stop event is set instead of sitting out its 30 s
+    import threading
+
+    from services.sim.service import RenderWorker
+
+    release = threading.Event()
+    worker = RenderWorker(sink=lambda renderer, job: release.wait(10.0))
+    stop = threading.Event()
+    assert worker.submit({"n": 0}, stop=stop) is not None  # idle: queued at once
+    threading.Timer(0.2, stop.set).start()
+    # the first frame is still in the sink (for 10 s): without the stop this returned after it
+    assert worker.submit({"n": 1}, stop=stop) is None
+    release.set()
+    worker.close()
