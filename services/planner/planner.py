@@ -329,11 +329,24 @@ class Planner:
         hand motion); ``other`` (a different feasible grasp, or the failed selection) is taken
         only after that. Safety is unchanged: control still avoids the hand points, and no grasp
         starts from a held choice (its standoff error is not reported; see `_observation`).
+
+        A feasible ``other`` scoring ``switch_score_gap`` more than the held choice is taken at
+        once: the hold exists so that noise does not switch between near-equal grasps, not to
+        keep a poor grasp (often a kept-missing one, its score frozen where it was last seen)
+        while clearly better ones pass only now and then near the giver's fingers (seen: a dish
+        bowl approached for 2 s on a grasp scored 0.01 while rim grasps at 0.4-0.5 passed in one
+        tick of five, then dropped). The switch goes one way: back from the better grasp to a
+        poorer one only after the better one has failed for ``keep_choice_s``.
         """
         if (self._found is None or now_ns - self._found[1] > self.config.keep_choice_s * 1e9
                 or self._found[0].key != self.prev_key):
             return other
         old = self._found[0]
+        gap = self.config.switch_score_gap
+        if (gap > 0 and other.found and other.score is not None and old.score is not None
+                and other.score >= old.score + gap):
+            self.metrics.count("switch_to_better")
+            return other
         self.metrics.count("held_choice")
         return replace(old, path=None, path_kind=HELD, rejected=dict(other.rejected))
 

@@ -528,6 +528,57 @@ def test_a_choice_failing_its_checks_is_held_briefly_and_never_grasped(planner, 
     assert out.decision.action in ("approach", "grasp")
 
 
+def test_a_clearly_better_grasp_ends_the_hold_at_once(planner, shared_checker, monkeypatch):
+    """The hold keeps a choice that fails a tick against a near-equal one, not against a grasp
+    scored switch_score_gap more; the switch goes one way (a poorer one is still deferred)."""
+    scores = np.array([0.1, 0.1, 0.1], np.float32)
+    q = planner.q_home
+    t = T0
+    for _ in range(14):
+        out = planner.tick(t, scene.grasp_set(t, scores=scores), scene.clouds(t), scene.robot_state(t, q, planner.kin))
+        t += 66 * MS
+    assert out.decision.action == "approach"
+    chosen = out.selection.key
+    real_check = planner.checker.check
+
+    def check_without_chosen(cands, order, prev_key=None):
+        order = np.array([i for i in order if cands.key(int(i)) != chosen], dtype=np.int64)
+        return real_check(cands, order, prev_key=prev_key)
+
+    monkeypatch.setattr(planner.checker, "check", check_without_chosen)
+    # the others as poor as the choice: held
+    out = planner.tick(t, scene.grasp_set(t, scores=scores), scene.clouds(t), scene.robot_state(t, q, planner.kin))
+    assert out.selection.key == chosen and planner.held
+    # another scored far higher passes: taken at once (the smoothed score needs a few frames)
+    better = np.full(3, 0.95, np.float32)
+    better[chosen[0]] = 0.1
+    keys = []
+    for _ in range(3):
+        t += 66 * MS
+        out = planner.tick(t, scene.grasp_set(t, scores=better), scene.clouds(t), scene.robot_state(t, q, planner.kin))
+        keys.append(out.selection.key)
+    assert keys[-1] != chosen and not planner.held
+    assert planner.metrics.counters.get("switch_to_better", 0) >= 1
+    # with the rule off, the same scene holds the choice
+    monkeypatch.undo()
+    shared_checker._seeds.clear()
+    off = Planner(PlannerConfig(switch_score_gap=0.0), checker=shared_checker)
+    t = T0
+    for _ in range(14):
+        out = off.tick(t, scene.grasp_set(t, scores=scores), scene.clouds(t), scene.robot_state(t, q, off.kin))
+        t += 66 * MS
+    chosen = out.selection.key
+    real_off = off.checker.check
+    monkeypatch.setattr(off.checker, "check", lambda c, o, prev_key=None: real_off(
+        c, np.array([i for i in o if c.key(int(i)) != chosen], dtype=np.int64), prev_key=prev_key))
+    better = np.full(3, 0.95, np.float32)
+    better[chosen[0]] = 0.1
+    for _ in range(3):
+        t += 66 * MS
+        out = off.tick(t, scene.grasp_set(t, scores=better), scene.clouds(t), scene.robot_state(t, q, off.kin))
+    assert out.selection.key == chosen and off.held
+
+
 def test_a_thumb_between_the_fingers_rejects_the_grasp(shared_checker):
     chk = shared_checker
     q_home = np.asarray(chk.kin.limits.q_home, float)
