@@ -145,12 +145,3 @@ def pose_distance(T1: np.ndarray, T2: np.ndarray, w_q: float = 0.1) -> np.ndarra
     q2 = matrix_to_quat(T2[..., :3, :3])
     dot = np.abs(np.sum(q1 * q2, axis=-1))
     return np.sum(dp * dp, axis=-1) + w_q * (1.0 - dot)
-
-
-def crop_cut(points: np.ndarray, centre: np.ndarray, radius_m: float, band_m: float) -> np.ndarray:
-    """(N,) True for the points within ``band_m`` of the surface of the crop sphere (``radius_m``
-    about ``centre``) that perception cut the cloud with: there the cloud ends, not the object.
-    Grasping keeps grasps off them (`analytic.reaches_past_crop`); the planner continues the
-    object past them for control's obstacles (`planner.obstacles.unseen_continuation`)."""
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    return np.linalg.norm(pts - np.asarray(centre, dtype=np.float64), axis=1) >= radius_m - band_m

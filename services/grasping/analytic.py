@@ -47,7 +47,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from common.geometry import crop_cut
 from common.robot import gripper as gr
 from services.grasping.backs import complete_back, is_draped_sheet, is_sheet, slab_back, solid_behind_face
 from services.grasping.boxes import Box, box_alignment, box_back, box_pinches, fit_box, snap_normals
@@ -301,7 +300,8 @@ def prepare_frame(object_points: np.ndarray, hand_points: np.ndarray, palm_T: np
     c = pts[observed].mean(axis=0) if len(pts) else np.zeros(3)
     cut = np.zeros((0, 3))
     if crop_radius_m is not None and palm_T is not None and len(obj):
-        cut = obj[crop_cut(obj, np.asarray(palm_T, float)[:3, 3], crop_radius_m, params.crop_band)]
+        r = np.linalg.norm(obj - np.asarray(palm_T, float)[:3, 3], axis=1)
+        cut = obj[r >= crop_radius_m - params.crop_band]
     return Frame(pts, normals, hand, c, preferred_approach(c, hand, palm_T, params), raw, observed, sheet,
                  cut, box, back_measured)
 

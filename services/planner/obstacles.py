@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from common import messages as m
-from common.geometry import crop_cut, pose_to_matrix, rotation_angle
+from common.geometry import pose_to_matrix
 from common.robot.gripper import HAND_TCP_OFFSET
 from services.planner.config import PlannerConfig
 
@@ -106,56 +106,22 @@ def check_points(clouds: m.HandObjectClouds, cfg: PlannerConfig, arm: np.ndarray
 
 
 def with_object_obstacles(obstacles: np.ndarray, object_points: np.ndarray, target: np.ndarray,
-                          T_hand: np.ndarray | None, n: int, until_m: float, until_rad: float = np.inf,
-                          unseen: np.ndarray | None = None) -> np.ndarray:
+                          T_hand: np.ndarray | None, n: int, until_m: float) -> np.ndarray:
     """The obstacles for control on the way to a standoff or the clear pose: the hand's, and up to
-    ``n`` object points (and the ``unseen`` continuation of the object past the crop,
-    `unseen_continuation`) until the tcp is within ``until_m`` of the target's tcp and the hand
-    within ``until_rad`` of its orientation.
+    ``n`` object points while the tcp is farther than ``until_m`` from the target's tcp.
 
     The checks keep the standoff and the joint path clear of the giver; control's motion policy
     moves in task space, not along that joint path, and on the way it can sweep the gripper
     through the object (seen: the palm met a held cereal box's corner and the giver let go).
     Near the standoff the object goes out of the set again: the grasp's approach corridor is
-    free of it by construction, and its repulsion there would hold the gripper off the target.
-    Near in position is not enough while the wrist is still turning: the hand swings about the
-    tcp (seen: the tcp 3 cm from a standoff below a newspaper, the hand still 120 degrees off,
-    and the hand's body swept into the paper's unseen part)."""
+    free of it by construction, and its repulsion there would hold the gripper off the target."""
     if n <= 0 or not len(object_points):
         return obstacles
     if T_hand is not None:
-        target = np.asarray(target)
-        off = HAND_TCP_OFFSET * (target[:3, 2] - T_hand[:3, 2])
-        near = float(np.linalg.norm(target[:3, 3] - T_hand[:3, 3] + off)) <= until_m
-        if near and float(rotation_angle(target[:3, :3], T_hand[:3, :3])) <= until_rad:
+        off = HAND_TCP_OFFSET * (np.asarray(target)[:3, 2] - T_hand[:3, 2])
+        if float(np.linalg.norm(np.asarray(target)[:3, 3] - T_hand[:3, 3] + off)) <= until_m:
             return obstacles
-    parts = [obstacles, subsample(object_points, n).astype(np.float32, copy=False)]
-    if unseen is not None and len(unseen):
-        parts.append(np.asarray(unseen, dtype=np.float32))
-    return np.concatenate(parts)
-
-
-def unseen_continuation(clouds: m.HandObjectClouds, n: int, reach_m: float, band_m: float) -> np.ndarray:
-    """(K, 3) float32 points where the object goes on past the camera crop, unseen.
-
-    Perception crops the cloud to a sphere about the palm (the paper's 20 cm), so a large object
-    held at one end (a newspaper, a pillow, a book standing on the giver's hand) is seen only to
-    that sphere and goes on past it. Each of up to ``n / 4`` cut points (`crop_cut`) is continued
-    radially away from the palm, at 4 steps up to ``reach_m``: a guess at the rest of the object,
-    good enough to keep the robot's hand out of it on the way to a standoff (seen: three
-    newspapers of 24 Dec dropped when the hand's body met their unseen part on its way under
-    them, the giver letting go on that contact). Empty without a crop radius or a cut."""
-    if n <= 0 or clouds.crop_radius_m is None or not len(clouds.object_points):
-        return np.zeros((0, 3), np.float32)
-    obj = np.asarray(clouds.object_points, dtype=np.float64)
-    palm = np.asarray(clouds.palm.position, dtype=np.float64)
-    cut = subsample(obj[crop_cut(obj, palm, clouds.crop_radius_m, band_m)], max(1, n // 4))
-    if not len(cut):
-        return np.zeros((0, 3), np.float32)
-    u = cut - palm
-    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-9)
-    steps = reach_m * np.arange(1, 5) / 4.0
-    return (cut[None] + steps[:, None, None] * u[None]).reshape(-1, 3).astype(np.float32)
+    return np.concatenate([obstacles, subsample(object_points, n).astype(np.float32, copy=False)])
 
 
 def forearm_points(palm: np.ndarray, from_m: float, to_m: float, radius_m: float, step_m: float = 0.02,

@@ -13,8 +13,7 @@ rate; it publishes what comes back. Everything between is here, so that tests an
    the grasp line can be walked from the arm's own configuration: `line_reachable`);
 4. the command of the chosen action, with the hand points (downsampled) and the giver's forearm
    as obstacles for control's collision policy (on the way to a standoff or the clear pose the
-   object too, with its guessed continuation past the camera crop: `with_object_obstacles`,
-   `unseen_continuation`) and a 200 ms deadline. The approach is RMPflow's
+   object too, `with_object_obstacles`) and a 200 ms deadline. The approach is RMPflow's
    (`track_pose`) unless the straight joint line is blocked (a detour or an RRT), or RMPflow
    has stalled or reached the standoff on the wrong IK branch (`progress.py`): then control
    follows the checked joint path (`follow_path`).
@@ -48,7 +47,6 @@ from services.planner.obstacles import (
     limit_push_at_fingers,
     limit_push_at_palm,
     subsample,
-    unseen_continuation,
     with_object_obstacles,
 )
 from services.planner.progress import ApproachProgress
@@ -562,11 +560,8 @@ class Planner:
         if mode in ("track_pose", "grasp_line") and target is None:
             mode = "hold"  # nothing to go to this tick: stop rather than guess
         if intent.target in ("standoff", "clear") and target is not None and clouds is not None:
-            unseen = unseen_continuation(clouds, cfg.unseen_obstacle_points, cfg.unseen_obstacle_reach_m,
-                                         cfg.unseen_obstacle_band_m)
             obstacles = with_object_obstacles(obstacles, np.asarray(clouds.object_points), target, T_hand,
-                                              cfg.object_obstacle_points, cfg.object_obstacle_until_m,
-                                              cfg.object_obstacle_until_rad, unseen)
+                                              cfg.object_obstacle_points, cfg.object_obstacle_until_m)
         self._seq += 1
         return m.MotionCommand(
             # the camera frame this command was computed from: latency is traced from it

@@ -766,40 +766,6 @@ def test_object_points_are_obstacles_on_the_way_and_not_at_the_standoff():
     assert len(with_object_obstacles(hand, obj, standoff, None, 200, 0.08)) == 5 + 200
     assert len(with_object_obstacles(hand, obj, standoff, near, 200, 0.08)) == 5
     assert len(with_object_obstacles(hand, obj, standoff, far, 0, 0.08)) == 5
-    # near in position but the wrist still turning (the hand swings about the tcp): kept
-    turning = make_transform(Rotation.from_euler("z", 120, degrees=True).as_matrix(), [0.45, 0.0, 0.45])
-    assert len(with_object_obstacles(hand, obj, standoff, turning, 200, 0.08, 0.5)) == 5 + 200
-    assert len(with_object_obstacles(hand, obj, standoff, turning, 200, 0.08)) == 5  # no angle limit
-    # the unseen continuation joins them (and leaves with them)
-    extra = np.ones((7, 3), np.float32)
-    assert len(with_object_obstacles(hand, obj, standoff, far, 200, 0.08, 0.5, extra)) == 5 + 200 + 7
-    assert len(with_object_obstacles(hand, obj, standoff, near, 200, 0.08, 0.5, extra)) == 5
-
-
-def test_the_object_goes_on_past_the_crop_away_from_the_palm():
-    """A sheet held at one end, cut by the 20 cm crop sphere: its continuation starts at the cut
-    and runs away from the palm (where the newspaper's unseen part hung), never back toward it."""
-    from services.planner.obstacles import unseen_continuation
-
-    palm = np.array([0.66, 0.0, 0.40])
-    # a sheet in the x-z plane reaching from the palm toward the robot (-x), cropped at 20 cm
-    x, z = np.meshgrid(np.arange(0.30, 0.70, 0.004), np.arange(0.30, 0.60, 0.004))
-    sheet = np.stack([x.ravel(), np.zeros(x.size), z.ravel()], axis=1)
-    seen = sheet[np.linalg.norm(sheet - palm, axis=1) <= 0.20].astype(np.float32)
-    clouds = scene.clouds(T0)
-    clouds = clouds.model_copy(update={"object_points": seen, "crop_radius_m": 0.20,
-                                       "palm": clouds.palm.model_copy(update={"position": tuple(palm)})})
-    pts = unseen_continuation(clouds, 160, 0.15, 0.015)
-    assert 0 < len(pts) <= 160
-    r = np.linalg.norm(pts - palm, axis=1)
-    assert r.min() > 0.20 and r.max() <= 0.20 + 0.15 + 1e-6  # all outside the crop, within the reach
-    assert np.abs(pts[:, 1]).max() < 1e-6  # in the sheet's plane
-    assert (pts[:, 0] < 0.50).mean() > 0.3  # much of it toward the robot, where the sheet goes on
-    # no crop radius (an old recording) or nothing at the sphere's surface: nothing added
-    assert len(unseen_continuation(clouds.model_copy(update={"crop_radius_m": None}), 160, 0.15, 0.015)) == 0
-    small = seen[np.linalg.norm(seen - palm, axis=1) < 0.1]
-    assert len(unseen_continuation(clouds.model_copy(update={"object_points": small}), 160, 0.15, 0.015)) == 0
-    assert len(unseen_continuation(clouds, 0, 0.15, 0.015)) == 0
 
 
 def test_near_zero_grasps_wait_out_the_score_floors_patience_then_are_taken(shared_checker):
