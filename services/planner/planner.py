@@ -330,8 +330,10 @@ class Planner:
         only after that. Safety is unchanged: control still avoids the hand points, and no grasp
         starts from a held choice (its standoff error is not reported; see `_observation`).
 
-        A feasible ``other`` scoring ``switch_score_gap`` more than the held choice is taken at
-        once: the hold exists so that noise does not switch between near-equal grasps, not to
+        Opt-in (``switch_score_gap`` > 0; off by default: with it at 0.2 the household runs
+        scored 86 % against 83 %, but each of three systematic seed-0 runs had a hand contact on
+        the turning cereal box, README): a feasible ``other`` scoring ``switch_score_gap`` more
+        than the held choice is taken at once: the hold exists so that noise does not switch between near-equal grasps, not to
         keep a poor grasp (often a kept-missing one, its score frozen where it was last seen)
         while clearly better ones pass only now and then near the giver's fingers (seen: a dish
         bowl approached for 2 s on a grasp scored 0.01 while rim grasps at 0.4-0.5 passed in one

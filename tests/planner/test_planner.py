@@ -528,9 +528,11 @@ def test_a_choice_failing_its_checks_is_held_briefly_and_never_grasped(planner, 
     assert out.decision.action in ("approach", "grasp")
 
 
-def test_a_clearly_better_grasp_ends_the_hold_at_once(planner, shared_checker, monkeypatch):
-    """The hold keeps a choice that fails a tick against a near-equal one, not against a grasp
-    scored switch_score_gap more; the switch goes one way (a poorer one is still deferred)."""
+def test_a_clearly_better_grasp_ends_the_hold_at_once(shared_checker, monkeypatch):
+    """With switch_score_gap on (opt-in), the hold keeps a choice that fails a tick against a
+    near-equal one, not against a grasp scored that much more; off (the default), it holds."""
+    shared_checker._seeds.clear()
+    planner = Planner(PlannerConfig(switch_score_gap=0.2), checker=shared_checker)
     scores = np.array([0.1, 0.1, 0.1], np.float32)
     q = planner.q_home
     t = T0
@@ -559,10 +561,10 @@ def test_a_clearly_better_grasp_ends_the_hold_at_once(planner, shared_checker, m
         keys.append(out.selection.key)
     assert keys[-1] != chosen and not planner.held
     assert planner.metrics.counters.get("switch_to_better", 0) >= 1
-    # with the rule off, the same scene holds the choice
+    # with the rule off (the default), the same scene holds the choice
     monkeypatch.undo()
     shared_checker._seeds.clear()
-    off = Planner(PlannerConfig(switch_score_gap=0.0), checker=shared_checker)
+    off = Planner(PlannerConfig(), checker=shared_checker)
     t = T0
     for _ in range(14):
         out = off.tick(t, scene.grasp_set(t, scores=scores), scene.clouds(t), scene.robot_state(t, q, off.kin))
