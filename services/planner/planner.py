@@ -330,15 +330,11 @@ class Planner:
         only after that. Safety is unchanged: control still avoids the hand points, and no grasp
         starts from a held choice (its standoff error is not reported; see `_observation`).
 
-        Opt-in (``switch_score_gap`` > 0; off by default: with it at 0.2 the household runs
-        scored 86 % against 83 %, but each of three systematic seed-0 runs had a hand contact on
-        the turning cereal box, README): a feasible ``other`` scoring ``switch_score_gap`` more
-        than the held choice is taken at once: the hold exists so that noise does not switch between near-equal grasps, not to
-        keep a poor grasp (often a kept-missing one, its score frozen where it was last seen)
-        while clearly better ones pass only now and then near the giver's fingers (seen: a dish
-        bowl approached for 2 s on a grasp scored 0.01 while rim grasps at 0.4-0.5 passed in one
-        tick of five, then dropped). The switch goes one way: back from the better grasp to a
-        poorer one only after the better one has failed for ``keep_choice_s``.
+        Opt-in, ``switch_score_gap`` > 0: a feasible ``other`` scoring that much more than the
+        held choice is taken at once, one way only (seen: a dish bowl approached for 2 s on a
+        kept grasp scored 0.01 while rim grasps at 0.4-0.5 passed one tick in five, then
+        dropped). Off by default: at 0.2 the household runs scored 86 % against 83 %, but three
+        of five systematic runs had a hand contact under the turning cereal box (README).
         """
         if (self._found is None or now_ns - self._found[1] > self.config.keep_choice_s * 1e9
                 or self._found[0].key != self.prev_key):

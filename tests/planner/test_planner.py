@@ -531,54 +531,38 @@ def test_a_choice_failing_its_checks_is_held_briefly_and_never_grasped(planner, 
 def test_a_clearly_better_grasp_ends_the_hold_at_once(shared_checker, monkeypatch):
     """With switch_score_gap on (opt-in), the hold keeps a choice that fails a tick against a
     near-equal one, not against a grasp scored that much more; off (the default), it holds."""
-    shared_checker._seeds.clear()
-    planner = Planner(PlannerConfig(switch_score_gap=0.2), checker=shared_checker)
-    scores = np.array([0.1, 0.1, 0.1], np.float32)
-    q = planner.q_home
-    t = T0
-    for _ in range(14):
-        out = planner.tick(t, scene.grasp_set(t, scores=scores), scene.clouds(t), scene.robot_state(t, q, planner.kin))
-        t += 66 * MS
-    assert out.decision.action == "approach"
-    chosen = out.selection.key
-    real_check = planner.checker.check
 
-    def check_without_chosen(cands, order, prev_key=None):
-        order = np.array([i for i in order if cands.key(int(i)) != chosen], dtype=np.int64)
-        return real_check(cands, order, prev_key=prev_key)
+    def approach_then_offer_better(planner):
+        """Approach on three equal grasps, then the choice fails its checks while the others
+        score far higher: (the choice, held on the first such tick, the key 3 ticks later)."""
+        shared_checker._seeds.clear()
+        q, t, scores = planner.q_home, T0, np.full(3, 0.1, np.float32)
+        for _ in range(14):
+            out = planner.tick(t, scene.grasp_set(t, scores=scores), scene.clouds(t), scene.robot_state(t, q, planner.kin))
+            t += 66 * MS
+        assert out.decision.action == "approach"
+        chosen = out.selection.key
+        real_check = planner.checker.check
+        monkeypatch.setattr(planner.checker, "check", lambda c, o, prev_key=None: real_check(
+            c, np.array([i for i in o if c.key(int(i)) != chosen], dtype=np.int64), prev_key=prev_key))
+        # the others as poor as the choice: held
+        planner.tick(t, scene.grasp_set(t, scores=scores), scene.clouds(t), scene.robot_state(t, q, planner.kin))
+        held_first = planner.held and planner.selection.key == chosen
+        better = np.full(3, 0.95, np.float32)
+        better[chosen[0]] = 0.1
+        for _ in range(3):  # the smoothed score needs a few frames
+            t += 66 * MS
+            out = planner.tick(t, scene.grasp_set(t, scores=better), scene.clouds(t), scene.robot_state(t, q, planner.kin))
+        monkeypatch.undo()
+        return chosen, held_first, out.selection.key
 
-    monkeypatch.setattr(planner.checker, "check", check_without_chosen)
-    # the others as poor as the choice: held
-    out = planner.tick(t, scene.grasp_set(t, scores=scores), scene.clouds(t), scene.robot_state(t, q, planner.kin))
-    assert out.selection.key == chosen and planner.held
-    # another scored far higher passes: taken at once (the smoothed score needs a few frames)
-    better = np.full(3, 0.95, np.float32)
-    better[chosen[0]] = 0.1
-    keys = []
-    for _ in range(3):
-        t += 66 * MS
-        out = planner.tick(t, scene.grasp_set(t, scores=better), scene.clouds(t), scene.robot_state(t, q, planner.kin))
-        keys.append(out.selection.key)
-    assert keys[-1] != chosen and not planner.held
-    assert planner.metrics.counters.get("switch_to_better", 0) >= 1
-    # with the rule off (the default), the same scene holds the choice
-    monkeypatch.undo()
-    shared_checker._seeds.clear()
+    on = Planner(PlannerConfig(switch_score_gap=0.2), checker=shared_checker)
+    chosen, held_first, key = approach_then_offer_better(on)
+    assert held_first and key != chosen and not on.held
+    assert on.metrics.counters.get("switch_to_better", 0) >= 1
     off = Planner(PlannerConfig(), checker=shared_checker)
-    t = T0
-    for _ in range(14):
-        out = off.tick(t, scene.grasp_set(t, scores=scores), scene.clouds(t), scene.robot_state(t, q, off.kin))
-        t += 66 * MS
-    chosen = out.selection.key
-    real_off = off.checker.check
-    monkeypatch.setattr(off.checker, "check", lambda c, o, prev_key=None: real_off(
-        c, np.array([i for i in o if c.key(int(i)) != chosen], dtype=np.int64), prev_key=prev_key))
-    better = np.full(3, 0.95, np.float32)
-    better[chosen[0]] = 0.1
-    for _ in range(3):
-        t += 66 * MS
-        out = off.tick(t, scene.grasp_set(t, scores=better), scene.clouds(t), scene.robot_state(t, q, off.kin))
-    assert out.selection.key == chosen and off.held
+    chosen, held_first, key = approach_then_offer_better(off)
+    assert held_first and key == chosen and off.held
 
 
 def test_a_thumb_between_the_fingers_rejects_the_grasp(shared_checker):
