@@ -150,6 +150,19 @@ class NetConfig(BaseModel):
         description="... and only where the grown mask leaves this share of the object points in the crop: an "
                     "object seen only between the fingers is all boundary (without it 19 more of 80 held-out frames "
                     "had no object cloud)")
+    hand_colours: int = Field(
+        default=3, ge=0, le=8,
+        description="the gated net's hand cells outside the skeleton's capsules go to the object when their colour is "
+                    "none of this many colours of the hand in this frame (k-means of the cells both call hand; "
+                    "segment.off_colour): the net calls a cream bottle in a dark fist hand; 0 = off")
+    hand_colour_min_share: float = Field(default=0.1, ge=0.0, lt=1.0,
+                                         description="... a colour holding less of the hand's cells is not the hand's")
+    hand_colour_light_weight: float = Field(default=0.5, ge=0.0, le=1.0,
+                                            description="... CIELAB lightness weighted by this (shading changes it most)")
+    hand_colour_spread: float = Field(default=3.0, gt=0.0,
+                                      description="... off beyond this many times the hand cells' median distance to their colour")
+    hand_colour_min_dist: float = Field(default=20.0, ge=0.0, description="... and beyond this distance (8-bit CIELAB units)")
+    hand_colour_min_reference: int = Field(default=50, ge=1, description="... and only with this many hand cells to learn from")
     surface_radius_m: float = Field(default=0.02, gt=0.0, description="... the object points within this")
     surface_k: int = Field(default=20, ge=3, description="... this many of them (12: IoU 0.817 against 0.830)")
     surface_max_rms_m: float = Field(default=0.002, gt=0.0, description="... lying this flat (RMS from their plane)")

@@ -261,6 +261,77 @@ def on_object_surface(candidates: np.ndarray, others: np.ndarray, radius_m: floa
     return found
 
 
+def colour_centres(lab: np.ndarray, k: int, iters: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic k-means of (N, 3) colours: the centres (k, 3) and the share of N each holds.
+
+    Seeded with the median and then, each in turn, the colour at the 95th percentile of the
+    distances to the centres so far (not the farthest: one stray pixel would take a centre);
+    a replayed frame gives the same centres."""
+    x = np.asarray(lab, dtype=np.float32).reshape(-1, 3)
+    centres = [np.median(x, axis=0)]
+    for _ in range(1, max(k, 1)):
+        d = np.min(np.linalg.norm(x[:, None] - np.asarray(centres)[None], axis=2), axis=1)
+        centres.append(x[int(np.argsort(d)[int(0.95 * (len(d) - 1))])])
+    c = np.asarray(centres, dtype=np.float32)
+    for _ in range(iters):
+        lbl = np.argmin(np.linalg.norm(x[:, None] - c[None], axis=2), axis=1)
+        for j in range(len(c)):
+            if np.any(lbl == j):
+                c[j] = x[lbl == j].mean(axis=0)
+    lbl = np.argmin(np.linalg.norm(x[:, None] - c[None], axis=2), axis=1)
+    return c, np.bincount(lbl, minlength=len(c)) / max(len(x), 1)
+
+
+@dataclass(frozen=True)
+class ColourRule:
+    """Parameters of `off_colour` for `UnionSegmenter` (the defaults are NetConfig's)."""
+
+    clusters: int
+    min_share: float
+    light_weight: float
+    spread: float
+    min_dist: float
+    min_reference: int
+    max_samples: int = 2000
+
+    @classmethod
+    def from_config(cls, n) -> "ColourRule":
+        """From a `NetConfig`'s ``hand_colour*`` keys."""
+        return cls(n.hand_colours, n.hand_colour_min_share, n.hand_colour_light_weight, n.hand_colour_spread,
+                   n.hand_colour_min_dist, n.hand_colour_min_reference)
+
+
+def off_colour(color: np.ndarray, reference: np.ndarray, candidates: np.ndarray, rule: ColourRule) -> np.ndarray:
+    """(h, w) bool: the ``candidates`` cells whose colour is none of the hand's own in this frame.
+
+    The hand's colours are those of the ``reference`` cells (where the net and the skeleton's
+    capsules both say hand: skin, the sleeve, their lit and shaded sides), as ``rule.clusters``
+    k-means centres in CIELAB with lightness weighted by ``rule.light_weight`` (shading changes
+    lightness more than hue); centres holding under ``rule.min_share`` of the reference are
+    dropped (an object inside the capsules is a small part of them). A candidate is off when it
+    lies farther from every centre than ``rule.spread`` times the reference's median distance to
+    its centre and ``rule.min_dist``. Fewer than ``rule.min_reference`` reference cells: none is.
+
+    Where it serves: the net, trained on bare hands with pasted objects, calls an object held in
+    the fist hand whatever its colour (a cream bottle in a dark hand); the skeleton does not
+    reach it, the gate does. Where the object has the hand's colour it finds nothing."""
+    off = np.zeros(candidates.shape, dtype=bool)
+    n_ref = int(reference.sum())
+    if rule.clusters <= 0 or n_ref < rule.min_reference or not candidates.any():
+        return off
+    lab = cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2LAB).astype(np.float32)
+    lab[..., 0] *= rule.light_weight
+    ref = lab[reference]
+    ref = ref[:: max(1, n_ref // rule.max_samples)]  # every k-th: the k-means' cost stays bounded
+    centres, share = colour_centres(ref, rule.clusters)
+    centres = centres[share >= rule.min_share]
+    spread = float(np.median(np.min(np.linalg.norm(ref[:, None] - centres[None], axis=2), axis=1)))
+    cand = lab[candidates]
+    dist = np.min(np.linalg.norm(cand[:, None] - centres[None], axis=2), axis=1)
+    off[candidates] = dist > max(rule.spread * spread, rule.min_dist)
+    return off
+
+
 @dataclass(frozen=True)
 class SurfaceRule:
     """Parameters of `on_object_surface` for `UnionSegmenter` (the defaults are NetConfig's)."""
@@ -293,6 +364,10 @@ class UnionSegmenter(Segmenter):
     object where they continue its surface (`on_object_surface`): the capsules are as wide as
     the finger they stand for, and also take what the finger lies on.
 
+    ``colour`` (optional): the first segmenter's hand cells outside the second's are dropped
+    where their colour is none of the hand's own in this frame (`off_colour`): the net calls an
+    object held in the fist hand whatever its colour.
+
     ``dilate_cells`` (optional, off in the service): the union's hand mask grown by that many
     cells, the grown cells candidates of the surface rule too, unless the grown mask leaves
     under ``dilate_min_kept`` of the object-labelled points within ``crop_radius_m`` of the palm
@@ -300,8 +375,8 @@ class UnionSegmenter(Segmenter):
 
     def __init__(self, first: Segmenter, second: Segmenter, gate: Segmenter | None = None,
                  surface: SurfaceRule | None = None, dilate_cells: int = 0, dilate_min_kept: float = 0.0,
-                 crop_radius_m: float = 0.2) -> None:
-        self.first, self.second, self.gate, self.surface = first, second, gate, surface
+                 crop_radius_m: float = 0.2, colour: ColourRule | None = None) -> None:
+        self.first, self.second, self.gate, self.surface, self.colour = first, second, gate, surface, colour
         self.dilate_cells, self.dilate_min_kept, self.crop_radius_m = dilate_cells, dilate_min_kept, crop_radius_m
         self.name = f"{first.name}+{second.name}" + ("(gated)" if gate is not None else "")
 
@@ -310,6 +385,9 @@ class UnionSegmenter(Segmenter):
         if self.gate is not None:
             first &= self.gate.mask(inp)
         second = self.second.mask(inp)
+        if self.colour is not None:
+            # the net's hand cells beyond the capsules that are none of the hand's colours
+            first &= ~off_colour(inp.color, first & second, first & ~second, self.colour)
         union = first | second
         s, d = self.surface, self.dilate_cells
         if s is None and d <= 0:
@@ -389,9 +467,10 @@ def make_segmenter(cfg) -> Segmenter:
         surface = None
         if n.surface_tol_m > 0:
             surface = SurfaceRule.from_config(n)
+        colour = ColourRule.from_config(n) if n.hand_colours > 0 else None
         return UnionSegmenter(net, DepthSegmenter(n.union_finger_radius_m, n.union_palm_radius_m,
                                                   d.forearm_m, d.forearm_wrist_radius_m, d.forearm_radius_m, elbow_r),
-                              gate, surface, n.dilate_cells, n.dilate_min_kept, cfg.crop.radius_m)
+                              gate, surface, n.dilate_cells, n.dilate_min_kept, cfg.crop.radius_m, colour)
     if kind == "depth":
         return depth
     if kind == "color":

@@ -7,10 +7,12 @@ import numpy as np
 
 from services.perception.cloud import CameraModel, Roi
 from services.perception.config import NetConfig
-from services.perception.segment import SegInput, Segmenter, SurfaceRule, UnionSegmenter, on_object_surface
+from services.perception.segment import (ColourRule, SegInput, Segmenter, SurfaceRule, UnionSegmenter, colour_centres,
+                                         off_colour, on_object_surface)
 
 
 RULE = SurfaceRule.from_config(NetConfig())  # the service's parameters
+COLOUR = ColourRule.from_config(NetConfig())
 
 
 def _plane(half_x: float, half_y: float, step: float) -> np.ndarray:
@@ -127,3 +129,60 @@ def test_the_dilation_is_skipped_where_it_would_take_most_of_a_small_object():
                              crop_radius_m=0.2)
     assert greedy.mask(inp)[obj].all()  # the sliver is all boundary: dilation takes it
     assert not guarded.mask(inp)[obj].any()  # the guard keeps it
+
+
+def _held_bottle_frame(bottle_rgb: tuple[int, int, int]):
+    """A dark hand (two shades: lit and shaded) with a navy sleeve, the capsules over most of
+    them, and a bottle beside the fist that the net calls hand too."""
+    h, w = 120, 160
+    yy, xx = np.mgrid[:h, :w]
+    color = np.zeros((h, w, 3), np.uint8)
+    arm = (xx >= 60) & (xx < 100) & (yy < 50)
+    hand = (xx >= 55) & (xx < 105) & (yy >= 50) & (yy < 90)
+    color[arm] = (30, 35, 80)
+    color[hand] = (95, 70, 55)
+    color[hand & (xx >= 90)] = (60, 45, 35)  # the shaded side of the hand
+    bottle = (xx >= 105) & (xx < 130) & (yy >= 55) & (yy < 85)
+    color[bottle] = bottle_rgb
+    fingers_out = (xx >= 100) & (xx < 105) & (yy >= 50) & (yy < 90)  # hand beyond the capsules
+    capsules = (arm | hand) & ~fingers_out
+    net = arm | hand | bottle
+    depth = np.full((h, w), 0.6, np.float32)
+    inp = SegInput(color, depth, Roi(0, 0, w, h), CameraModel(w, h, 200.0, 200.0, w / 2, h / 2),
+                   {"palm": np.float32([0.0, 0.0, 0.6])})
+    return inp, net, capsules, bottle, fingers_out
+
+
+def test_colour_centres_are_deterministic_and_find_the_shades():
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal((40, 130, 140), 2, (600, 3)), rng.normal((25, 128, 135), 2, (300, 3)),
+                        rng.normal((20, 140, 100), 2, (100, 3))]).astype(np.float32)
+    c1, s1 = colour_centres(x, 3)
+    c2, s2 = colour_centres(x, 3)
+    assert np.array_equal(c1, c2) and np.array_equal(s1, s2)
+    assert sorted(np.round(s1, 1).tolist()) == [0.1, 0.3, 0.6]
+    for want in ((40, 130, 140), (25, 128, 135), (20, 140, 100)):
+        assert np.min(np.linalg.norm(c1 - np.float32(want), axis=1)) < 2.0
+
+
+def test_a_cream_bottle_in_a_dark_fist_goes_to_the_object_and_the_hand_stays():
+    inp, net, capsules, bottle, fingers_out = _held_bottle_frame((225, 220, 200))
+    off = off_colour(inp.color, net & capsules, net & ~capsules, COLOUR)
+    assert off[bottle].all()
+    assert not off[fingers_out].any()  # the hand's own colour beyond the capsules stays hand
+    plain = UnionSegmenter(_Fixed(net, "net"), _Fixed(capsules, "caps"))
+    ruled = UnionSegmenter(_Fixed(net, "net"), _Fixed(capsules, "caps"), colour=COLOUR)
+    assert plain.mask(inp)[bottle].all()
+    got = ruled.mask(inp)
+    assert not got[bottle].any() and got[capsules | fingers_out].all()
+
+
+def test_an_object_of_the_hands_own_colour_or_too_little_hand_changes_nothing():
+    inp, net, capsules, bottle, _ = _held_bottle_frame((95, 70, 55))
+    assert not off_colour(inp.color, net & capsules, net & ~capsules, COLOUR).any()
+    inp, net, capsules, bottle, _ = _held_bottle_frame((225, 220, 200))
+    few = np.zeros_like(capsules)
+    few[60, 60:60 + COLOUR.min_reference - 1] = True
+    assert not off_colour(inp.color, few, net & ~capsules, COLOUR).any()
+    off = ColourRule(0, COLOUR.min_share, COLOUR.light_weight, COLOUR.spread, COLOUR.min_dist, COLOUR.min_reference)
+    assert not off_colour(inp.color, net & capsules, net & ~capsules, off).any()
