@@ -268,18 +268,22 @@ def colour_centres(lab: np.ndarray, k: int, iters: int = 8) -> tuple[np.ndarray,
     distances to the centres so far (not the farthest: one stray pixel would take a centre);
     a replayed frame gives the same centres."""
     x = np.asarray(lab, dtype=np.float32).reshape(-1, 3)
-    centres = [np.median(x, axis=0)]
+    c = np.median(x, axis=0)[None]
     for _ in range(1, max(k, 1)):
-        d = np.min(np.linalg.norm(x[:, None] - np.asarray(centres)[None], axis=2), axis=1)
-        centres.append(x[int(np.argsort(d)[int(0.95 * (len(d) - 1))])])
-    c = np.asarray(centres, dtype=np.float32)
+        d = _sq_dist(x, c).min(axis=1)
+        c = np.concatenate([c, x[np.argpartition(d, int(0.95 * (len(d) - 1)))[int(0.95 * (len(d) - 1))]][None]])
     for _ in range(iters):
-        lbl = np.argmin(np.linalg.norm(x[:, None] - c[None], axis=2), axis=1)
-        for j in range(len(c)):
-            if np.any(lbl == j):
-                c[j] = x[lbl == j].mean(axis=0)
-    lbl = np.argmin(np.linalg.norm(x[:, None] - c[None], axis=2), axis=1)
+        lbl = np.argmin(_sq_dist(x, c), axis=1)
+        count = np.bincount(lbl, minlength=len(c))
+        sums = np.stack([np.bincount(lbl, weights=x[:, i], minlength=len(c)) for i in range(3)], axis=1)
+        c = np.where(count[:, None] > 0, sums / np.maximum(count, 1)[:, None], c).astype(np.float32)
+    lbl = np.argmin(_sq_dist(x, c), axis=1)
     return c, np.bincount(lbl, minlength=len(c)) / max(len(x), 1)
+
+
+def _sq_dist(x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(N, K) squared distances of N points to K centres."""
+    return (x * x).sum(axis=1)[:, None] - 2.0 * x @ c.T + (c * c).sum(axis=1)[None]
 
 
 @dataclass(frozen=True)
@@ -322,13 +326,12 @@ def off_colour(color: np.ndarray, reference: np.ndarray, candidates: np.ndarray,
     lab = cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2LAB).astype(np.float32)
     lab[..., 0] *= rule.light_weight
     ref = lab[reference]
-    ref = ref[:: max(1, n_ref // rule.max_samples)]  # every k-th: the k-means' cost stays bounded
+    ref = ref[:: max(1, -(-n_ref // rule.max_samples))]  # every k-th: the k-means' cost stays bounded
     centres, share = colour_centres(ref, rule.clusters)
     centres = centres[share >= rule.min_share]
-    spread = float(np.median(np.min(np.linalg.norm(ref[:, None] - centres[None], axis=2), axis=1)))
-    cand = lab[candidates]
-    dist = np.min(np.linalg.norm(cand[:, None] - centres[None], axis=2), axis=1)
-    off[candidates] = dist > max(rule.spread * spread, rule.min_dist)
+    spread = float(np.sqrt(np.median(np.maximum(_sq_dist(ref, centres).min(axis=1), 0.0))))
+    dist2 = _sq_dist(lab[candidates], centres).min(axis=1)
+    off[candidates] = dist2 > max(rule.spread * spread, rule.min_dist) ** 2
     return off
 
 
