@@ -163,6 +163,10 @@ class NetConfig(BaseModel):
                                       description="... off beyond this many times the hand cells' median distance to their colour")
     hand_colour_min_dist: float = Field(default=20.0, ge=0.0, description="... and beyond this distance (8-bit CIELAB units)")
     hand_colour_min_reference: int = Field(default=50, ge=1, description="... and only with this many hand cells to learn from")
+    hand_colour_margin_m: float = Field(
+        default=0.015, ge=0.0,
+        description="... and only this far beyond the union's capsules: the object's surface next to the fingers "
+                    "stays hand, as the planner's clearances were set with it")
     surface_radius_m: float = Field(default=0.02, gt=0.0, description="... the object points within this")
     surface_k: int = Field(default=20, ge=3, description="... this many of them (12: IoU 0.817 against 0.830)")
     surface_max_rms_m: float = Field(default=0.002, gt=0.0, description="... lying this flat (RMS from their plane)")

@@ -367,9 +367,11 @@ class UnionSegmenter(Segmenter):
     object where they continue its surface (`on_object_surface`): the capsules are as wide as
     the finger they stand for, and also take what the finger lies on.
 
-    ``colour`` (optional): the first segmenter's hand cells outside the second's are dropped
-    where their colour is none of the hand's own in this frame (`off_colour`): the net calls an
-    object held in the fist hand whatever its colour.
+    ``colour`` (optional): the first segmenter's hand cells outside the second's (or outside
+    ``colour_near``'s, wider capsules) are dropped where their colour is none of the hand's own
+    in this frame (`off_colour`): the net calls an object held in the fist hand whatever its
+    colour. The wider capsules keep the object's surface next to the fingers hand: the planner's
+    clearances were set with it there.
 
     ``dilate_cells`` (optional, off in the service): the union's hand mask grown by that many
     cells, the grown cells candidates of the surface rule too, unless the grown mask leaves
@@ -378,8 +380,10 @@ class UnionSegmenter(Segmenter):
 
     def __init__(self, first: Segmenter, second: Segmenter, gate: Segmenter | None = None,
                  surface: SurfaceRule | None = None, dilate_cells: int = 0, dilate_min_kept: float = 0.0,
-                 crop_radius_m: float = 0.2, colour: ColourRule | None = None) -> None:
+                 crop_radius_m: float = 0.2, colour: ColourRule | None = None,
+                 colour_near: Segmenter | None = None) -> None:
         self.first, self.second, self.gate, self.surface, self.colour = first, second, gate, surface, colour
+        self.colour_near = colour_near
         self.dilate_cells, self.dilate_min_kept, self.crop_radius_m = dilate_cells, dilate_min_kept, crop_radius_m
         self.name = f"{first.name}+{second.name}" + ("(gated)" if gate is not None else "")
 
@@ -389,8 +393,9 @@ class UnionSegmenter(Segmenter):
             first &= self.gate.mask(inp)
         second = self.second.mask(inp)
         if self.colour is not None:
-            # the net's hand cells beyond the capsules that are none of the hand's colours
-            first &= ~off_colour(inp.color, first & second, first & ~second, self.colour)
+            # the net's hand cells beyond the (widened) capsules that are none of the hand's colours
+            near = second if self.colour_near is None else self.colour_near.mask(inp)
+            first &= ~off_colour(inp.color, first & second, first & ~near, self.colour)
         union = first | second
         s, d = self.surface, self.dilate_cells
         if s is None and d <= 0:
@@ -471,9 +476,15 @@ def make_segmenter(cfg) -> Segmenter:
         if n.surface_tol_m > 0:
             surface = SurfaceRule.from_config(n)
         colour = ColourRule.from_config(n) if n.hand_colours > 0 else None
+        near = None
+        if colour is not None and n.hand_colour_margin_m > 0:
+            m = n.hand_colour_margin_m
+            near = DepthSegmenter(n.union_finger_radius_m + m, n.union_palm_radius_m + m, d.forearm_m,
+                                  d.forearm_wrist_radius_m + m, d.forearm_radius_m + m,
+                                  None if elbow_r is None else elbow_r + m)
         return UnionSegmenter(net, DepthSegmenter(n.union_finger_radius_m, n.union_palm_radius_m,
                                                   d.forearm_m, d.forearm_wrist_radius_m, d.forearm_radius_m, elbow_r),
-                              gate, surface, n.dilate_cells, n.dilate_min_kept, cfg.crop.radius_m, colour)
+                              gate, surface, n.dilate_cells, n.dilate_min_kept, cfg.crop.radius_m, colour, near)
     if kind == "depth":
         return depth
     if kind == "color":
