@@ -151,10 +151,12 @@ class NetConfig(BaseModel):
                     "object seen only between the fingers is all boundary (without it 19 more of 80 held-out frames "
                     "had no object cloud)")
     hand_colours: int = Field(
-        default=3, ge=0, le=8,
-        description="the gated net's hand cells outside the skeleton's capsules go to the object when their colour is "
-                    "none of this many colours of the hand in this frame (k-means of the cells both call hand; "
-                    "segment.off_colour): the net calls a cream bottle in a dark fist hand; 0 = off")
+        default=0, ge=0, le=8,
+        description="opt-in, 0 = off (3 when on): the gated net's hand cells beyond the skeleton's capsules go to the "
+                    "object when their colour is none of this many colours of the hand in this frame (k-means of the "
+                    "cells both call hand; segment.off_colour): the net calls a cream bottle in a dark fist hand. "
+                    "Held-out set: hand IoU 0.83 -> 0.88, object kept 84 -> 88.5 %, hand points called object 1.64 -> "
+                    "1.19 %; but systematic seed 1 went 14 -> 10 of 15 (cereal-box drops; at margin 0: finger contacts)")
     hand_colour_min_share: float = Field(default=0.1, ge=0.0, lt=1.0,
                                          description="... a colour holding less of the hand's cells is not the hand's")
     hand_colour_light_weight: float = Field(default=0.5, ge=0.0, le=1.0,

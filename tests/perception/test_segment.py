@@ -12,7 +12,7 @@ from services.perception.segment import (ColourRule, SegInput, Segmenter, Surfac
 
 
 RULE = SurfaceRule.from_config(NetConfig())  # the service's parameters
-COLOUR = ColourRule.from_config(NetConfig())
+COLOUR = ColourRule.from_config(NetConfig(hand_colours=3))  # opt-in in the service: its parameters, switched on
 
 
 def _plane(half_x: float, half_y: float, step: float) -> np.ndarray:
@@ -186,3 +186,12 @@ def test_an_object_of_the_hands_own_colour_or_too_little_hand_changes_nothing():
     assert not off_colour(inp.color, few, net & ~capsules, COLOUR).any()
     off = ColourRule(0, COLOUR.min_share, COLOUR.light_weight, COLOUR.spread, COLOUR.min_dist, COLOUR.min_reference)
     assert not off_colour(inp.color, net & capsules, net & ~capsules, off).any()
+
+
+def test_the_wider_capsules_keep_the_object_surface_next_to_the_fingers_hand():
+    inp, net, capsules, bottle, fingers_out = _held_bottle_frame((225, 220, 200))
+    next_to_fingers = bottle & (np.mgrid[:120, :160][1] < 112)
+    wide = _Fixed(capsules | fingers_out | next_to_fingers, "wide")
+    got = UnionSegmenter(_Fixed(net, "net"), _Fixed(capsules, "caps"), colour=COLOUR, colour_near=wide).mask(inp)
+    assert got[next_to_fingers].all()  # within the margin: hand as before
+    assert not got[bottle & ~next_to_fingers].any()  # beyond it: the bottle's own
