@@ -269,9 +269,10 @@ def colour_centres(lab: np.ndarray, k: int, iters: int = 8) -> tuple[np.ndarray,
     a replayed frame gives the same centres."""
     x = np.asarray(lab, dtype=np.float32).reshape(-1, 3)
     c = np.median(x, axis=0)[None]
+    q = int(0.95 * (len(x) - 1))
     for _ in range(1, max(k, 1)):
         d = _sq_dist(x, c).min(axis=1)
-        c = np.concatenate([c, x[np.argpartition(d, int(0.95 * (len(d) - 1)))[int(0.95 * (len(d) - 1))]][None]])
+        c = np.concatenate([c, x[np.argpartition(d, q)[q]][None]])
     for _ in range(iters):
         lbl = np.argmin(_sq_dist(x, c), axis=1)
         count = np.bincount(lbl, minlength=len(c))
@@ -467,23 +468,18 @@ def make_segmenter(cfg) -> Segmenter:
         if not cfg.net.union_skeleton:
             return net
         n = cfg.net
-        gate = None
-        if n.gate_radius_m > 0:
-            gate = DepthSegmenter(n.gate_radius_m, n.gate_radius_m, d.forearm_m,
-                                  d.forearm_wrist_radius_m + n.gate_arm_margin_m, d.forearm_radius_m + n.gate_arm_margin_m,
-                                  None if elbow_r is None else elbow_r + n.gate_arm_margin_m)
-        surface = None
-        if n.surface_tol_m > 0:
-            surface = SurfaceRule.from_config(n)
+
+        def capsules(finger_m: float, palm_m: float, arm_margin_m: float) -> DepthSegmenter:
+            """The skeleton's capsules at these radii, the forearm cone widened by the margin."""
+            return DepthSegmenter(finger_m, palm_m, d.forearm_m, d.forearm_wrist_radius_m + arm_margin_m,
+                                  d.forearm_radius_m + arm_margin_m, None if elbow_r is None else elbow_r + arm_margin_m)
+
+        gate = capsules(n.gate_radius_m, n.gate_radius_m, n.gate_arm_margin_m) if n.gate_radius_m > 0 else None
+        surface = SurfaceRule.from_config(n) if n.surface_tol_m > 0 else None
         colour = ColourRule.from_config(n) if n.hand_colours > 0 else None
-        near = None
-        if colour is not None and n.hand_colour_margin_m > 0:
-            m = n.hand_colour_margin_m
-            near = DepthSegmenter(n.union_finger_radius_m + m, n.union_palm_radius_m + m, d.forearm_m,
-                                  d.forearm_wrist_radius_m + m, d.forearm_radius_m + m,
-                                  None if elbow_r is None else elbow_r + m)
-        return UnionSegmenter(net, DepthSegmenter(n.union_finger_radius_m, n.union_palm_radius_m,
-                                                  d.forearm_m, d.forearm_wrist_radius_m, d.forearm_radius_m, elbow_r),
+        m = n.hand_colour_margin_m
+        near = capsules(n.union_finger_radius_m + m, n.union_palm_radius_m + m, m) if colour and m > 0 else None
+        return UnionSegmenter(net, capsules(n.union_finger_radius_m, n.union_palm_radius_m, 0.0),
                               gate, surface, n.dilate_cells, n.dilate_min_kept, cfg.crop.radius_m, colour, near)
     if kind == "depth":
         return depth
