@@ -8,12 +8,14 @@ loop calls at ``config.rate_hz`` on the clock in use. `run_service` turns that i
 
 Config precedence: defaults < TOML file < ``--set key=value`` < dedicated flags. The process
 declares a liveliness token ``health/<name>``, publishes ``metrics/<name>`` at 1 Hz and exits
-cleanly within a second of SIGINT or SIGTERM.
+cleanly within a second of SIGINT or SIGTERM. SIGUSR1 prints every thread's stack to stderr and
+the daemon goes on (`faulthandler`): what to ask of a daemon that does not stop or answer.
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import logging
 import os
@@ -307,6 +309,8 @@ def run_service(
         print(config.model_dump_json(indent=2))
         return 0
     logging.basicConfig(level=config.log_level.upper(), format=f"%(asctime)s {service_cls.name} %(levelname)s %(message)s")
+    # a hung daemon's threads, on demand, even with the main thread stuck in a C call
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     try:
         bus = Bus.open(config.zenoh_config, config.cell)
     except HandoverError as exc:

@@ -63,6 +63,10 @@ class Proc:
             try:
                 self.proc.wait(timeout)
             except subprocess.TimeoutExpired:
+                # where it hangs goes into its log before the kill (run_service's SIGUSR1 dump;
+                # a sim ignored SIGINT for 15 s twice on 24 Dec under the full suite)
+                self.proc.send_signal(signal.SIGUSR1)
+                time.sleep(1.0)
                 self.proc.kill()
                 self.proc.wait()
         self._log.close()

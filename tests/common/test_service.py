@@ -63,6 +63,25 @@ def test_daemon_runs_reports_metrics_and_exits_on_signals(bus, zenoh_config_file
             proc.wait()
 
 
+def test_sigusr1_prints_every_threads_stack_and_the_daemon_goes_on(bus, zenoh_config_file, cell, tmp_path):
+    log = open(tmp_path / "echo.log", "wb")
+    proc = subprocess.Popen([sys.executable, "-c", DAEMON, "--zenoh-config", str(zenoh_config_file),
+                             "--cell", cell, "--set", "rate_hz=50"], stderr=log)
+    try:
+        assert wait_for(lambda: "echo" in bus.live_services(timeout=0.3), 15)
+        proc.send_signal(signal.SIGUSR1)
+        text = lambda: (tmp_path / "echo.log").read_text(errors="replace")  # noqa: E731
+        assert wait_for(lambda: "Current thread" in text() or "Thread 0x" in text(), 10), text()
+        assert "metrics" in text() or "_metrics_loop" in text()  # the other threads are there too
+        assert proc.poll() is None  # still running
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(10) == 0
+    finally:
+        proc.kill()
+        proc.wait()
+        log.close()
+
+
 def test_bad_config_is_a_clear_error(zenoh_config_file, cell):
     out = subprocess.run([sys.executable, "-c", DAEMON, "--set", "rate_hz=-3"], capture_output=True, text=True,
                          timeout=30)
